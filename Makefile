@@ -1,0 +1,34 @@
+# Every target creates (once) and uses the virtual environment at .venv.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+
+.PHONY: setup test train bench docs data clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[test]"
+	touch $@
+
+test: setup
+	$(PY) -m pytest
+
+# A short real training run (a few minutes on 2 CPU cores) that ends with the evaluation table.
+train: setup
+	$(PY) -m zson_jax.train split=14_8 preset=quick out_dir=runs/quick resume=true
+
+bench: setup
+	$(PY) -m zson_jax.bench
+
+docs: setup
+	$(PY) experiments/scenes_doc.py
+
+# Regenerate the packaged data from ../shared/data (only where the raw data is at hand).
+data: setup
+	$(PY) -m zson_jax.data.package
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -1,0 +1,26 @@
+import os
+
+import numpy as np
+import pytest
+
+from zson_jax.ithor import RawScene, SceneObject
+
+
+def obj(oid, otype, lo, hi, openable=False, is_open=False, parents=()):
+    lo, hi = np.array(lo, float), np.array(hi, float)
+    c = (lo + hi) / 2
+    return SceneObject(oid, otype, c, hi - lo, openable, is_open, tuple(parents), c.copy())
+
+
+def make_scene(objects, points, name="FloorPlan1"):
+    """A hand-made scene: a 10 m floor, the given objects and reachable (x, z) points."""
+    pts = np.array(points, float)
+    return RawScene(name, list(objects), np.array([-5.0, -0.1, -5.0]), np.array([5.0, 0.0, 5.0]), pts, None)
+
+
+@pytest.fixture(scope="session")
+def bank():
+    """The real 120-scene bank (compiled once per machine into the cache)."""
+    from zson_jax.scenes import load_bank
+
+    return load_bank()

@@ -1,0 +1,184 @@
+"""Import of the AI2-THOR formats (object metadata, reachable positions) and the packaged compact scene file.
+
+The raw files (../shared/data/ithor) are read only by `python -m zson_jax.data.package`, which writes
+zson_jax/data/ithor_scenes.json.gz; at run time the project reads only that packaged file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gzip
+import io
+import json
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from zson_jax.errors import UserError
+from zson_jax.vocab import ALL_SCENES, room_of_scene
+
+GRID = 0.25  # metres between reachable positions
+PACKAGE_FILE = "ithor_scenes.json.gz"
+PACKAGE_FORMAT = 1
+
+
+@dataclasses.dataclass
+class SceneObject:
+    object_id: str
+    object_type: str
+    center: np.ndarray  # (3,) axis-aligned box centre, metres
+    size: np.ndarray  # (3,) axis-aligned box size
+    openable: bool
+    is_open: bool
+    parents: tuple[str, ...]  # parentReceptacles, objectIds
+    position: np.ndarray  # (3,) the object's pivot ("position")
+
+    @property
+    def lo(self):
+        return self.center - self.size / 2
+
+    @property
+    def hi(self):
+        return self.center + self.size / 2
+
+
+@dataclasses.dataclass
+class RawScene:
+    name: str
+    objects: list[SceneObject]  # Floor excluded (it bounds the room instead)
+    floor_lo: np.ndarray  # (3,)
+    floor_hi: np.ndarray
+    reachable_alfred: np.ndarray  # (P, 2) x, z on the grid
+    reachable_allenact: np.ndarray | None  # (P, 2) or None (scenes 26-30 of each room type)
+
+    @property
+    def room(self) -> str:
+        return room_of_scene(self.name)
+
+
+def _vec3(d, where):
+    try:
+        return np.array([float(d["x"]), float(d["y"]), float(d["z"])])
+    except (KeyError, TypeError, ValueError):
+        raise UserError(f"malformed scene metadata {where}: expected {{x, y, z}}, got {str(d)[:60]}")
+
+
+def parse_objects(meta, where: str):
+    """AI2-THOR `event.metadata["objects"]` (a list, or a dict keyed by objectId) -> (objects, floor box)."""
+    if isinstance(meta, dict):
+        meta = list(meta.values())
+    if not isinstance(meta, list) or not meta:
+        raise UserError(f"malformed scene metadata {where}: expected a non-empty list of AI2-THOR objects")
+    objects, floor = [], None
+    for i, o in enumerate(meta):
+        try:
+            oid, otype, box = o["objectId"], o["objectType"], o["axisAlignedBoundingBox"]
+            center, size = _vec3(box["center"], where), _vec3(box["size"], where)
+        except (KeyError, TypeError):
+            raise UserError(f"malformed scene metadata {where}: object {i} lacks objectId, objectType or "
+                            f"axisAlignedBoundingBox")
+        if not np.all(np.isfinite(center)) or not np.all(np.isfinite(size)) or np.any(size < 0):
+            raise UserError(f"malformed scene metadata {where}: object {oid} has a non-finite or negative box")
+        if otype == "Floor":
+            floor = (center - size / 2, center + size / 2)
+            continue
+        position = _vec3(o["position"], where) if "position" in o else center
+        objects.append(SceneObject(str(oid), str(otype), center, size, bool(o.get("openable", False)),
+                                   bool(o.get("isOpen", False)), tuple(o.get("parentReceptacles") or ()), position))
+    if floor is None:
+        raise UserError(f"malformed scene metadata {where}: no Floor object gives the room's bounds")
+    return objects, floor
+
+
+def check_grid(points, where: str) -> np.ndarray:
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) == 0:
+        raise UserError(f"malformed reachable file {where}: expected a non-empty (P, 2) array of x, z")
+    off = np.abs(pts / GRID - np.round(pts / GRID)) > 1e-3
+    if off.any():
+        bad = pts[off.any(axis=1)][0]
+        raise UserError(f"reachable file {where} has {int(off.any(axis=1).sum())} off-grid points (first: x="
+                        f"{bad[0]}, z={bad[1]}; the grid is {GRID} m)")
+    return np.unique(np.round(pts / GRID).astype(np.int64), axis=0) * GRID
+
+
+def load_raw_scene(raw_dir: str | Path, scene: str) -> RawScene:
+    """Read one floorplan from the raw data layout of ../shared/data."""
+    raw = Path(raw_dir)
+    room_of_scene(scene)
+    obj_path = raw / "ithor" / "objects" / f"{scene}.json"
+    try:
+        meta = json.loads(obj_path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise UserError(f"cannot read scene metadata {obj_path}: {e}")
+    objects, (flo, fhi) = parse_objects(meta, str(obj_path))
+    alfred_path = raw / "ithor" / "reachable_alfred" / f"{scene}-layout.npy"
+    try:
+        alfred = check_grid(np.load(alfred_path), str(alfred_path))
+    except (OSError, ValueError) as e:
+        raise UserError(f"cannot read reachable file {alfred_path}: {e}")
+    allen_path = raw / "ithor" / "reachable_allenact" / f"{scene}.json"
+    allen = None
+    if allen_path.exists():
+        try:
+            allen = check_grid(json.loads(allen_path.read_text())["points_xz"], str(allen_path))
+        except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
+            raise UserError(f"malformed reachable file {allen_path}: {e}")
+    return RawScene(scene, objects, flo, fhi, alfred, allen)
+
+
+# --- the packaged compact file --------------------------------------------------------------------------
+
+def _r(x):
+    return [round(float(v), 4) for v in x]
+
+
+def scene_to_json(s: RawScene) -> dict:
+    return {
+        "floor": [_r(s.floor_lo), _r(s.floor_hi)],
+        "objects": [[o.object_id, o.object_type, _r(o.center), _r(o.size), int(o.openable), int(o.is_open),
+                     list(o.parents), _r(o.position)] for o in s.objects],
+        "reachable_alfred": np.round(s.reachable_alfred / GRID).astype(int).tolist(),
+        "reachable_allenact": None if s.reachable_allenact is None
+        else np.round(s.reachable_allenact / GRID).astype(int).tolist(),
+    }
+
+
+def scene_from_json(name: str, d: dict, where: str) -> RawScene:
+    try:
+        objects = [SceneObject(o[0], o[1], np.array(o[2], float), np.array(o[3], float), bool(o[4]), bool(o[5]),
+                               tuple(o[6]), np.array(o[7], float)) for o in d["objects"]]
+        allen = d["reachable_allenact"]
+        return RawScene(name, objects, np.array(d["floor"][0], float), np.array(d["floor"][1], float),
+                        np.array(d["reachable_alfred"], float).reshape(-1, 2) * GRID,
+                        None if allen is None else np.array(allen, float).reshape(-1, 2) * GRID)
+    except (KeyError, IndexError, TypeError, ValueError):
+        raise UserError(f"malformed scene file {where}: scene {name} is not in the packaged format")
+
+
+def write_package(scenes: list[RawScene], path: str | Path, provenance: dict) -> None:
+    doc = {"format": PACKAGE_FORMAT, "provenance": provenance, "scenes": {s.name: scene_to_json(s) for s in scenes}}
+    text = json.dumps(doc, separators=(",", ":"), sort_keys=True).encode()
+    buf = io.BytesIO()
+    with gzip.GzipFile(fileobj=buf, mode="wb", mtime=0, compresslevel=9) as f:  # mtime=0: byte-reproducible
+        f.write(text)
+    Path(path).write_bytes(buf.getvalue())
+
+
+def package_path() -> Path:
+    return Path(str(resources.files("zson_jax.data").joinpath(PACKAGE_FILE)))
+
+
+def read_package(path: str | Path | None = None) -> dict[str, RawScene]:
+    path = Path(path) if path else package_path()
+    try:
+        doc = json.loads(gzip.decompress(path.read_bytes()))
+    except (OSError, EOFError, ValueError, gzip.BadGzipFile) as e:
+        raise UserError(f"missing or corrupted scene file {path}: {e}")
+    if not isinstance(doc, dict) or doc.get("format") != PACKAGE_FORMAT or not isinstance(doc.get("scenes"), dict):
+        raise UserError(f"malformed scene file {path}: not a zson_jax scene package of format {PACKAGE_FORMAT}")
+    missing = [s for s in ALL_SCENES if s not in doc["scenes"]]
+    if missing:
+        raise UserError(f"malformed scene file {path}: {len(missing)} scenes missing (first {missing[0]})")
+    return {name: scene_from_json(name, doc["scenes"][name], str(path)) for name in ALL_SCENES}
