@@ -10,6 +10,7 @@ import dataclasses
 import gzip
 import io
 import json
+import os
 from importlib import resources
 from pathlib import Path
 
@@ -167,7 +168,8 @@ def write_package(scenes: list[RawScene], path: str | Path, provenance: dict) ->
 
 
 def package_path() -> Path:
-    return Path(str(resources.files("zson_jax.data").joinpath(PACKAGE_FILE)))
+    """The packaged scene file, or the file named by $ZSON_SCENE_FILE (for a modified scene set)."""
+    return Path(os.environ.get("ZSON_SCENE_FILE") or str(resources.files("zson_jax.data").joinpath(PACKAGE_FILE)))
 
 
 def read_package(path: str | Path | None = None) -> dict[str, RawScene]:

@@ -365,7 +365,7 @@ _FIELDS = [f for f in SceneBank.__dataclass_fields__]
 def load_bank(package: str | Path | None = None, use_cache: bool = True, verbose: bool = False):
     """The full 120-scene bank, from the on-disk cache when its key matches, else compiled and cached."""
     package = Path(package) if package else package_path()
-    if not package.exists():
+    if not package.is_file():
         raise UserError(f"missing scene file {package}")
     key = cache_key(package)
     path = cache_dir() / f"bank-{key}.npz"

@@ -1,0 +1,121 @@
+"""Command lines: bad input gets one clear line and exit 2; runs reproduce; a SIGKILLed run resumes exactly."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=2",
+        "eval_episodes_per_room=2"]
+
+
+def run(module, *args, env=None, timeout=300):
+    e = dict(os.environ, **(env or {}))
+    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, env=e,
+                          timeout=timeout)
+
+
+def assert_user_error(r, msg):
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert msg in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["num_env=4"], "unknown key 'num_env' (did you mean: num_envs"),
+    (["num_envs=abc"], "num_envs='abc': expected a value of type int"),
+    (["self_attention=maybe"], "expected a value of type bool"),
+    (["split=14_9"], "unknown split or class '14_9'"),
+    (["split=Toastr"], "did you mean: Toaster"),
+    (["split=Mirror,ToiletPaper,SoapBar,Towel,SprayBottle"], "leaves room type Bathroom without seen targets"),
+    (["num_envs=0"], "num_envs=0: must be positive"),
+    (["total_episodes=-5"], "total_episodes=-5: must be positive"),
+    (["lr=0"], "lr=0.0: must be positive"),
+    (["model=ssnt"], "unknown model 'ssnt'"),
+    (["out_dir=/proc/zson"], "is not writable"),
+])
+def test_train_bad_input(args, msg):
+    assert_user_error(run("zson_jax.train", *args), msg)
+
+
+def test_missing_word_vectors_and_scene_file(tmp_path):
+    glove = tmp_path / "g.txt"
+    glove.write_text("apple 1 2 3\n")
+    assert_user_error(run("zson_jax.train", *TINY, f"glove={glove}", f"out_dir={tmp_path / 'a'}"),
+                      "lacks class 'AlarmClock'")
+    bad = tmp_path / "scenes.json.gz"
+    bad.write_bytes(b"garbage")
+    assert_user_error(run("zson_jax.train", *TINY, f"out_dir={tmp_path / 'b'}", env={"ZSON_SCENE_FILE": str(bad)}),
+                      "corrupted scene file")
+    assert_user_error(run("zson_jax.train", *TINY, f"out_dir={tmp_path / 'c'}",
+                          env={"ZSON_SCENE_FILE": str(tmp_path / "none.gz")}), "missing scene file")
+
+
+def test_evaluate_bad_input(tmp_path):
+    assert_user_error(run("zson_jax.evaluate", f"run_dir={tmp_path}"), "is not a run directory")
+    (tmp_path / "config.json").write_text(json.dumps({"split": "18_4"}))
+    assert_user_error(run("zson_jax.evaluate", f"run_dir={tmp_path}"), "no checkpoint")
+    assert_user_error(run("zson_jax.evaluate", f"run_dir={tmp_path}", "episodes_per_rom=3"), "unknown key")
+
+
+def read_run(d: Path):
+    return (d / "metrics.jsonl").read_text(), json.loads((d / "eval.json").read_text())
+
+
+def test_reproducible_and_guarded_out_dir(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        r = run("zson_jax.train", *TINY, "total_episodes=60", f"out_dir={d}")
+        assert r.returncode == 0, r.stderr[-3000:]
+        assert "| SSNet (this run" in r.stdout and "| Random (same evaluator) |" in r.stdout
+    ma, ea = read_run(a)
+    mb, eb = read_run(b)
+    assert ma == mb and ea == eb and len(ma.splitlines()) >= 2
+    assert json.loads((a / "episodes.json").read_text()) == json.loads((b / "episodes.json").read_text())
+    assert "packages" in json.loads((a / "versions.json").read_text())
+    # a second run into the same directory without resume is refused; nothing there is touched
+    before = {p: p.read_bytes() for p in a.iterdir() if p.is_file()}
+    assert_user_error(run("zson_jax.train", *TINY, "total_episodes=60", f"out_dir={a}"), "already holds a run")
+    assert_user_error(run("zson_jax.train", *TINY, "total_episodes=60", "lr=0.002", f"out_dir={a}", "resume=true"),
+                      "from a different config (lr: 0.0007 -> 0.002)")
+    assert before == {p: p.read_bytes() for p in a.iterdir() if p.is_file()}
+    # evaluate reproduces the run's own evaluation from its last checkpoint
+    r = run("zson_jax.evaluate", f"run_dir={a}", "episodes_per_room=2")
+    assert r.returncode == 0, r.stderr[-2000:]
+    ev = json.loads((a / "eval.json").read_text())
+    assert ev["unseen"] == ea["unseen"] and ev["seen"] == ea["seen"]
+
+
+def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
+    args = [*TINY, "total_episodes=400"]
+    ref = tmp_path / "ref"
+    r = run("zson_jax.train", *args, f"out_dir={ref}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    killed = tmp_path / "killed"
+    p = subprocess.Popen([sys.executable, "-m", "zson_jax.train", *args, f"out_dir={killed}"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ck = killed / "checkpoints"
+    deadline = time.time() + 240
+    while time.time() < deadline and not (ck.exists() and any(c.name.isdigit() and int(c.name) >= 4
+                                                             for c in ck.iterdir())):
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert not (killed / "eval.json").exists(), "the run finished before it could be killed"
+    r = run("zson_jax.train", *args, f"out_dir={killed}", "resume=true")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "resumed from checkpoint" in r.stderr
+    assert read_run(killed) == read_run(ref)
+
+
+def test_nan_in_training_stops_with_last_good_checkpoint(tmp_path):
+    d = tmp_path / "nan"
+    r = run("zson_jax.train", *TINY, "total_episodes=400", "lr=1e30", f"out_dir={d}")
+    assert_user_error(r, "NaN or inf in training at update")
+    assert (d / "checkpoints").exists() and not (d / "eval.json").exists()

@@ -1,0 +1,173 @@
+"""The environment on a hand-made scene, checked against hand-worked cases and numpy references."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import make_scene, obj
+from zson_jax import env as E
+from zson_jax import geometry as geo
+from zson_jax.embeddings import cosine_matrix
+from zson_jax.scenes import build_bank, pose_index
+from zson_jax.vocab import TARGET_INDEX, VOCAB_INDEX, parse_split
+
+EYE = geo.EYE_HEIGHT
+MOVE, LEFT, RIGHT, UP, DOWN, DONE = range(6)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """A kitchen corridor x = 0, 0.25, 0.5 (z = 0) with a Toaster ahead in +x (1.25 m from x = 0), a
+    Microwave beyond it to the side (1.55 m from x = 0: in reach only from x >= 0.25) and a Mug behind (-x)."""
+    objects = [obj("T", "Toaster", [1.25, EYE - 0.1, -0.1], [1.35, EYE + 0.1, 0.1]),
+               obj("W", "Microwave", [1.55, EYE - 0.2, 0.3], [1.75, EYE + 0.2, 0.6]),
+               obj("M", "Mug", [-0.6, EYE - 0.05, -0.05], [-0.5, EYE + 0.05, 0.05])]
+    raw = make_scene(objects, [[0, 0], [0.25, 0], [0.5, 0]])
+    bank, _ = build_bank({"FloorPlan1": raw}, scenes=("FloorPlan1",))
+    return bank
+
+
+def params_for(bank, split="18_4", **kw):
+    p = E.make_params(bank, parse_split(split), **kw)
+    # the only scene is a training scene for sampling purposes
+    return p.replace(room_scenes=jnp.zeros((4, 1), jnp.int32), room_num_scenes=jnp.ones(4, jnp.int32))
+
+
+def state_at(p, pos, rot, hor=0, target="Toaster", max_steps=30):
+    slot = list(np.asarray(p.bank.target_id[0])).index(TARGET_INDEX[target])
+    s = E.start_state(p, jnp.int32(0), jnp.int32(slot), jnp.int32(pos), jnp.int32(rot), max_steps)
+    return s.replace(pose=jnp.int32(pose_index(pos, rot, hor)))
+
+
+def test_transitions_and_done(tiny):
+    cfg = E.EnvConfig(num_rows=101)
+    p = params_for(tiny, "normal")
+    s = state_at(p, 0, 2)  # x = 0 facing +x
+    s1, r, term, trunc, succ = E.transition(cfg, p, s, MOVE)
+    assert int(s1.pose) == pose_index(1, 2, 0) and not term and not trunc
+    s2, *_ = E.transition(cfg, p, state_at(p, 0, 6), MOVE)  # facing -x: no position there, blocked
+    assert int(s2.pose) == pose_index(0, 6, 0)
+    s3, *_ = E.transition(cfg, p, s, LEFT)
+    assert int(s3.pose) == pose_index(0, 1, 0)
+    s4, *_ = E.transition(cfg, p, s, UP)
+    assert int(s4.pose) == int(s.pose)
+    s5, *_ = E.transition(cfg, p, s, DOWN)
+    assert int(s5.pose) == pose_index(0, 2, 1)
+    # Done where the Toaster is visible (x = 0.5 facing +x) succeeds with +5; at x = 0 facing -x it fails with 0
+    _, r, term, _, succ = E.transition(cfg, p, state_at(p, 2, 2), DONE)
+    assert bool(term) and bool(succ) and float(r) == 5.0
+    _, r, term, _, succ = E.transition(cfg, p, state_at(p, 0, 6), DONE)
+    assert bool(term) and not bool(succ) and float(r) == 0.0
+
+
+def test_observation_rows_unseen_removal_and_cs(tiny):
+    cos = cosine_matrix()
+    for split_name, n in (("normal", 101), ("18_4", 97)):
+        split = parse_split(split_name)
+        p = params_for(tiny, split_name)
+        o = np.asarray(E.observe(p, pose_index(2, 2, 0), TARGET_INDEX["Mug"]))
+        chex.assert_shape(o, (n, 5))
+        rows = list(split.rows)
+        np.testing.assert_allclose(o[:, 4], cos[rows, TARGET_INDEX["Mug"]], atol=1e-6)
+        visible = {rows[i] for i in np.flatnonzero(o[:, 0])}
+        if split_name == "normal":
+            assert visible == {VOCAB_INDEX["Toaster"], VOCAB_INDEX["Microwave"]}
+        else:  # Toaster is unseen in 18_4: its row is gone although it is in view
+            assert VOCAB_INDEX["Toaster"] not in rows and visible == {VOCAB_INDEX["Microwave"]}
+        i = rows.index(VOCAB_INDEX["Microwave"])
+        # the Microwave's box, worked from its corners: bank detections are what the compiler computed
+        lo, hi = np.array([1.55, EYE - 0.2, 0.3]), np.array([1.75, EYE + 0.2, 0.6])
+        box = geo.project_boxes(lo, hi, np.array([0.5, EYE, 0.0]), 90.0, 0.0)
+        ref = [(box[0] + box[2]) / 600, (box[1] + box[3]) / 600, (box[2] - box[0]) * (box[3] - box[1]) / 9e4]
+        np.testing.assert_allclose(o[i, :4], [1.0, *ref], atol=1e-5)
+        assert (o[np.flatnonzero(o[:, 0] == 0), :4] == 0).all()
+
+
+def reference_rewards(p, cos_rows, actions, start_state, partial=True, scale=1.0):
+    """Algorithm 1 in plain numpy over a scripted action list (no reset)."""
+    nxt, det, succ_mask = (np.asarray(x) for x in (p.bank.next_pose, p.bank.det_class, p.bank.success))
+    row_of = np.asarray(p.row_of_vocab)
+    pose, target, cs_max, out = int(start_state.pose), int(start_state.target), 0.0, []
+    for a in actions:
+        if a == DONE:
+            out.append(5.0 if (succ_mask[pose] >> target) & 1 else 0.0)
+            break
+        pose = nxt[pose, a]
+        rows = [row_of[c] for c in det[pose] if c >= 0 and row_of[c] >= 0]
+        cs = max([cos_rows[r, target] for r in rows], default=0.0)
+        if partial and cs > cs_max:
+            out.append(scale * cs)
+            cs_max = cs
+        else:
+            out.append(-0.01)
+    return out
+
+
+@pytest.mark.parametrize("partial,scale", [(True, 1.0), (True, 0.1), (False, 1.0)])
+def test_reward_algorithm_1(tiny, partial, scale):
+    cfg = E.EnvConfig(num_rows=101, partial_reward=partial)
+    p = params_for(tiny, "normal", partial_reward_scale=scale)
+    cos_rows = np.asarray(p.cos)
+    # target Mug, behind the start: turn to +x (Toaster in view), step (Microwave in reach too), turn to -x
+    # (the Mug comes into view on the 3rd left turn), step to it, Done.
+    actions = [RIGHT, RIGHT, MOVE, LEFT, LEFT, LEFT, LEFT, MOVE, DONE]
+    s = state_at(p, 0, 0, target="Mug")
+    got = []
+    for a in actions:
+        s, r, term, trunc, succ = E.transition(cfg, p, s, a)
+        got.append(float(r))
+    ref = reference_rewards(p, cos_rows, actions, state_at(p, 0, 0, target="Mug"), partial, scale)
+    np.testing.assert_allclose(got, ref, atol=1e-6)
+    c_toaster = cos_rows[VOCAB_INDEX["Toaster"], TARGET_INDEX["Mug"]]
+    c_micro = cos_rows[VOCAB_INDEX["Microwave"], TARGET_INDEX["Mug"]]
+    if partial:  # CS_max logic: a reward only when something more similar than before comes into view
+        assert got[0] == pytest.approx(scale * c_toaster, abs=1e-6)  # at 45 degrees the Toaster is in view
+        assert got[1] == pytest.approx(-0.01)
+        assert got[2] == pytest.approx(scale * c_micro if c_micro > c_toaster else -0.01, abs=1e-6)
+        # the Mug (CS 1) enters the 90 degree view on the 3rd left turn (heading 315, Mug at 45 degrees off)
+        assert got[3:5] == pytest.approx([-0.01] * 2) and got[5] == pytest.approx(scale * 1.0)
+        assert got[6:8] == pytest.approx([-0.01] * 2)  # the Mug again: CS_max is already 1
+    else:
+        assert got[:-1] == pytest.approx([-0.01] * (len(actions) - 1))
+    assert got[-1] == 5.0
+
+
+def test_auto_reset_resets_cs_max_and_reports_spl(tiny):
+    cfg = E.EnvConfig(num_rows=101, max_steps=3)
+    p = params_for(tiny, "normal")
+    s = state_at(p, 0, 2, target="Toaster", max_steps=3)
+    s = s.replace(cs_max=jnp.float32(0.9))
+    key = jax.random.PRNGKey(0)
+    s1, obs, r, done, info = E.step(cfg, p, s, MOVE, key)
+    assert not bool(done) and int(s1.t) == 1
+    s2, obs, r, done, info = E.step(cfg, p, s1, MOVE, key)  # now at x = 0.5 facing the Toaster
+    s3, obs, r, done, info = E.step(cfg, p, s2, DONE, key)
+    assert bool(done) and bool(info["success"]) and int(info["length"]) == 3
+    L = int(s.L)
+    assert float(info["spl"]) == pytest.approx(L / max(L, 3))
+    assert int(s3.t) == 0 and float(s3.cs_max) == 0.0  # the fresh episode starts with CS_max = 0
+    chex.assert_shape(obs, (101, 5))
+    # truncation at max_steps
+    s = state_at(p, 0, 6, target="Toaster", max_steps=3)
+    for i in range(3):
+        s, obs, r, done, info = E.step(cfg, p, s, LEFT if i % 2 else RIGHT, key)
+    assert bool(done) and bool(info["truncated"]) and not bool(info["terminated"])
+
+
+def test_L_on_hand_made_scene(tiny):
+    p = params_for(tiny, "normal")
+    slot = list(np.asarray(p.bank.target_id[0])).index(TARGET_INDEX["Toaster"])
+    L = np.asarray(p.bank.L)[:, slot]
+    assert L[pose_index(2, 2, 0)] == 1  # sees it: Done only
+    succ = (np.asarray(p.bank.success) >> TARGET_INDEX["Toaster"]) & 1 == 1
+    nxt = np.asarray(p.bank.next_pose)
+    # brute force: forward BFS from every pose
+    for start in range(len(nxt)):
+        seen, layer, d = {start}, [start], 0
+        while layer and not any(succ[i] for i in layer):
+            layer = list({int(j) for i in layer for j in nxt[i]} - seen)
+            seen |= set(layer)
+            d += 1
+        assert L[start] == d + 1

@@ -1,0 +1,122 @@
+"""A2C pieces against numpy references, the LSTM reset, and the vmapped sweep against single runs."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from zson_jax import env as E
+from zson_jax import learning as Lr
+from zson_jax.models import SSNet
+from zson_jax.vocab import parse_split
+
+
+def test_gae_against_numpy_loop():
+    rng = np.random.default_rng(0)
+    T, N, gamma, tau = 7, 3, 0.9, 0.8
+    r, v = rng.normal(size=(T, N)), rng.normal(size=(T, N))
+    v_last, v_term = rng.normal(size=N), rng.normal(size=(T, N))
+    term = np.zeros((T, N), bool)
+    trunc = np.zeros((T, N), bool)
+    term[2, 0] = True
+    trunc[4, 1] = True
+    done = term | trunc
+    following = np.concatenate([v[1:], v_last[None]])
+    nv = np.where(trunc, v_term, np.where(term, 0.0, following))
+    adv, ret = Lr.gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(nv), jnp.asarray(done), gamma, tau)
+    ref = np.zeros((T, N))
+    for n in range(N):
+        a = 0.0
+        for t in reversed(range(T)):
+            if term[t, n]:
+                nxt, a = 0.0, 0.0
+            elif trunc[t, n]:
+                nxt, a = v_term[t, n], 0.0  # bootstrap from the truncated state, cut the recursion
+            else:
+                nxt = v[t + 1, n] if t + 1 < T else v_last[n]
+            a = r[t, n] + gamma * nxt - v[t, n] + gamma * tau * a
+            ref[t, n] = a
+    np.testing.assert_allclose(adv, ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ret, ref + v, rtol=1e-5, atol=1e-6)
+    # tau = 1, no episode ends: returns are discounted reward sums bootstrapped by V(s_T)
+    adv1, ret1 = Lr.gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(following), jnp.zeros((T, N), bool), gamma, 1.0)
+    mc = np.array([sum(gamma ** (k - t) * r[k] for k in range(t, T)) + gamma ** (T - t) * v_last for t in range(T)])
+    np.testing.assert_allclose(ret1, mc, rtol=1e-5, atol=1e-5)
+
+
+def test_lstm_carry_reset_on_first():
+    model = SSNet()
+    B, n = 3, 7
+    obs = jax.random.normal(jax.random.PRNGKey(0), (B, n, 5))
+    params = model.init(jax.random.PRNGKey(1), SSNet.initial_carry(B), obs, jnp.zeros((B, 6)))
+    carry = jax.tree.map(lambda x: x + 1.0, SSNet.initial_carry(B))
+    probs = jnp.full((B, 6), 1 / 6)
+    first = jnp.array([True, False, True])
+    c_reset, pp = Lr.reset_where(first, (carry, probs))
+    chex.assert_trees_all_equal_shapes(c_reset, carry)
+    for i in range(B):
+        want = 0.0 if first[i] else 1.0
+        assert (c_reset[0][i] == want).all() and (c_reset[1][i] == want).all()
+        assert (pp[i] == (0.0 if first[i] else 1 / 6)).all()
+    _, logits_a, _ = model.apply(params, c_reset, obs, pp)
+    _, logits_b, _ = model.apply(params, SSNet.initial_carry(B), obs, jnp.zeros((B, 6)))
+    np.testing.assert_allclose(logits_a[0], logits_b[0], atol=1e-6)  # a reset row equals a fresh start
+    assert not np.allclose(logits_a[1], logits_b[1])
+
+
+def test_ssnet_attention_matches_numpy():
+    model = SSNet()
+    B, n = 2, 4
+    obs = jax.random.normal(jax.random.PRNGKey(3), (B, n, 5))
+    params = model.init(jax.random.PRNGKey(4), SSNet.initial_carry(B), obs, jnp.zeros((B, 6)))
+    p = jax.tree.map(np.asarray, params["params"])
+    o = np.asarray(obs)
+    q, k, v = o @ p["query"]["kernel"], o @ p["key"]["kernel"], o @ p["value"]["kernel"]
+    s = q @ k.transpose(0, 2, 1)
+    a = np.exp(s - s.max(-1, keepdims=True))
+    a /= a.sum(-1, keepdims=True)
+    x = np.concatenate([(a @ v).reshape(B, -1), np.zeros((B, 6))], -1)
+    assert p["lstm"]["ii"]["kernel"].shape == (5 * n + 6, 512)
+    # the LSTM's input gate pre-activation from our x equals flax's on the same input
+    carry, logits, value = model.apply(params, SSNet.initial_carry(B), obs, jnp.zeros((B, 6)))
+    chex.assert_shape([logits, value], [(B, 6), (B,)])
+    i_gate = x @ p["lstm"]["ii"]["kernel"] + p["lstm"]["hi"]["bias"]
+    g_gate = np.tanh(x @ p["lstm"]["ig"]["kernel"] + p["lstm"]["hg"]["bias"])
+    c = 1 / (1 + np.exp(-i_gate)) * g_gate  # c0 = 0
+    np.testing.assert_allclose(carry[0], c, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def small(bank):
+    b, _ = bank
+    split = parse_split("18_4")
+    ep = E.make_params(b, split)
+    static = Lr.StaticConfig(env=E.EnvConfig(num_rows=len(split.rows)), num_envs=4, rollout_steps=5)
+    return static, ep
+
+
+def test_sweep_vmap_matches_single_runs(small):
+    static, ep = small
+    init, update, chunk, train, _ = Lr.make_train(static)
+    keys = jnp.stack([jax.random.PRNGKey(1), jax.random.PRNGKey(2)])
+    hps = jax.tree.map(lambda *x: jnp.stack(x), Lr.HParams.make(lr=1e-3), Lr.HParams.make(lr=3e-3, entropy_coef=0.02))
+    fn = jax.jit(train, static_argnums=3)
+    both, m_both = jax.jit(jax.vmap(train, in_axes=(0, 0, None, None)), static_argnums=3)(keys, hps, ep, 3)
+    for i in range(2):
+        one, m_one = fn(keys[i], jax.tree.map(lambda x: x[i], hps), ep, 3)
+        chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], both.params), one.params, rtol=1e-4, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(both.env_state.pose[i]), np.asarray(one.env_state.pose))
+        assert float(m_both["episodes"][i]) == float(m_one["episodes"])
+    assert not np.allclose(both.params["params"]["actor"]["kernel"][0], both.params["params"]["actor"]["kernel"][1])
+
+
+def test_update_shapes_and_finite(small):
+    static, ep = small
+    init, update, chunk, train, _ = Lr.make_train(static)
+    r = init(jax.random.PRNGKey(0), Lr.HParams.make(), ep)
+    chex.assert_shape(r.obs, (4, 97, 5))
+    r2, m = jax.jit(update)(r, Lr.HParams.make(), ep)
+    assert set(Lr.METRIC_KEYS) <= set(m)
+    assert all(np.isfinite(float(v)) for v in m.values())
+    assert int(r2.updates) == 1 and float(m["steps"]) == 20

@@ -1,0 +1,108 @@
+"""`python -m zson_jax.bench [key=value ...]`: throughput on the real scene bank, one JSON line.
+
+env_sps: random actions through `env.step` (observations built, auto-reset) over num_envs environments.
+train_sps: the full A2C update loop with the paper-size SSNet (rollout, loss, gradient, optimizer).
+Compilation and a warm-up call are timed apart from the rates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import resource
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+from zson_jax import env as E
+from zson_jax import learning as Lr
+from zson_jax.config import parse_overrides
+from zson_jax.errors import UserError
+from zson_jax.scenes import NUM_ACTIONS, load_bank
+from zson_jax.vocab import parse_split
+
+
+@dataclasses.dataclass
+class BenchConfig:
+    split: str = "14_8"
+    num_envs: int = 256
+    rollout_steps: int = 20
+    updates_per_call: int = 10
+    env_steps_per_call: int = 200
+    repeats: int = 3
+    matmul_size: int = 2048
+
+
+def timed(fn, *args, repeats=3):
+    t = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t
+    jax.block_until_ready(compiled(*args))  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t)
+    return compiled, compile_s, best
+
+
+def matmul_gflops(n: int, repeats: int) -> float:
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    _, _, dt = timed(lambda x: x @ x, a, repeats=repeats)
+    return 2 * n ** 3 / dt / 1e9
+
+
+def main(argv=None) -> int:
+    try:
+        cfg = parse_overrides(BenchConfig, sys.argv[1:] if argv is None else argv)
+        split = parse_split(cfg.split)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    bank, _ = load_bank()
+    ep = E.make_params(bank, split)
+    ecfg = E.EnvConfig(num_rows=len(split.rows))
+    N = cfg.num_envs
+
+    def env_loop(key, ep):
+        state, _ = jax.vmap(E.reset, in_axes=(None, None, 0))(ecfg, ep, jax.random.split(key, N))
+
+        def body(c, _):
+            state, key, acc = c
+            key, ka, ks = jax.random.split(key, 3)
+            action = jax.random.randint(ka, (N,), 0, NUM_ACTIONS)
+            state, obs, reward, done, info = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0))(
+                ecfg, ep, state, action, jax.random.split(ks, N))
+            return (state, key, acc + obs[:, :, 0].sum() + reward.sum()), None
+
+        (_, _, acc), _ = jax.lax.scan(body, (state, key, jnp.zeros(())), None, length=cfg.env_steps_per_call)
+        return acc
+
+    _, env_compile, env_dt = timed(env_loop, jax.random.PRNGKey(0), ep, repeats=cfg.repeats)
+    static = Lr.StaticConfig(env=ecfg, num_envs=N, rollout_steps=cfg.rollout_steps,
+                             updates_per_call=cfg.updates_per_call)
+    init, update, chunk, train, _ = Lr.make_train(static)
+    hp = Lr.HParams.make()
+    runner = jax.jit(init)(jax.random.PRNGKey(0), hp, ep)
+    compiled, train_compile, train_dt = timed(chunk, runner, hp, ep, repeats=cfg.repeats)
+    steps = N * cfg.rollout_steps * cfg.updates_per_call
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops_per_step = float(cost.get("flops", 0.0)) / steps if cost else 0.0
+    gf = matmul_gflops(cfg.matmul_size, cfg.repeats)
+    train_sps = steps / train_dt
+    out = {"device": jax.devices()[0].device_kind, "num_envs": N, "rollout_steps": cfg.rollout_steps,
+           "env_sps": round(N * cfg.env_steps_per_call / env_dt), "train_sps": round(train_sps),
+           "compile_s": round(env_compile + train_compile, 2), "env_compile_s": round(env_compile, 2),
+           "train_compile_s": round(train_compile, 2),
+           "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
+           "flops_per_step": round(flops_per_step), "matmul_gflops": round(gf, 1),
+           "mfu": round(train_sps * flops_per_step / (gf * 1e9), 4)}
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""Typed, validated `key=value` configuration for training and evaluation (OmegaConf structured configs)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from zson_jax.errors import UserError, closest
+
+MODELS = ("ssnet",)
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    split: str = "14_8"  # 18_4, 14_8, normal, or a comma list of unseen target classes
+    model: str = "ssnet"
+    self_attention: bool = True
+    partial_reward: bool = True
+    partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
+    seed: int = 0
+    num_envs: int = 256
+    rollout_steps: int = 20
+    total_episodes: int = 900_000  # the paper's budget
+    lr: float = 7e-4
+    gamma: float = 0.99
+    gae_tau: float = 1.0
+    entropy_coef: float = 0.01
+    value_coef: float = 0.5
+    max_grad_norm: float = 100.0
+    updates_per_call: int = 20  # updates per compiled call (one progress-bar tick)
+    checkpoint_every: int = 200  # updates between checkpoints
+    eval_every: int = 0  # training episodes between evaluations on the test scenes; 0: only at the end
+    eval_episodes_per_room: int = 250
+    eval_seed: int = 0  # fixes the evaluation episode list
+    glove: str = ""  # a GloVe text file; empty: the packaged 106 vectors
+    out_dir: str = "runs/default"
+    resume: bool = False
+    preset: str = ""  # "quick": the README's short run
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # A short real run: about 10 minutes on 2 CPU cores (see README).
+    "quick": {"num_envs": 128, "rollout_steps": 20, "total_episodes": 150_000, "lr": 1e-3,
+              "eval_episodes_per_room": 100, "checkpoint_every": 100},
+}
+
+# Keys whose change does not alter what a run computes (resuming with them changed is allowed).
+RUN_INDEPENDENT = {"out_dir", "resume", "eval_every", "updates_per_call", "checkpoint_every"}
+
+
+def parse_overrides(cls, argv: list[str]):
+    """`key=value` strings -> a validated instance of the dataclass `cls`; UserError on any mistake."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    pairs = {}
+    for arg in argv:
+        if "=" not in arg:
+            raise UserError(f"argument {arg!r} is not key=value" + closest(arg, fields))
+        k, v = arg.split("=", 1)
+        if k not in fields:
+            raise UserError(f"unknown key {k!r}" + closest(k, fields))
+        pairs[k] = v
+    base = OmegaConf.structured(cls)
+    preset = pairs.get("preset", "")
+    if preset:
+        if preset not in PRESETS:
+            raise UserError(f"unknown preset {preset!r}: presets are {', '.join(PRESETS)}" + closest(preset, PRESETS))
+        base = OmegaConf.merge(base, PRESETS[preset])
+    for k, v in pairs.items():
+        try:
+            if fields[k].type in (str, "str"):  # taken verbatim: YAML would read 14_8 as the integer 148
+                base[k] = v
+            else:
+                base = OmegaConf.merge(base, OmegaConf.from_dotlist([f"{k}={v}"]))
+        except OmegaConfBaseException:
+            t = fields[k].type
+            tname = t if isinstance(t, str) else t.__name__
+            raise UserError(f"{k}={v!r}: expected a value of type {tname}")
+    cfg = OmegaConf.to_object(base)
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg):
+    positive_int = ("num_envs", "rollout_steps", "total_episodes", "updates_per_call", "checkpoint_every",
+                    "eval_episodes_per_room")
+    for k in positive_int:
+        if hasattr(cfg, k) and getattr(cfg, k) <= 0:
+            raise UserError(f"{k}={getattr(cfg, k)}: must be positive")
+    if hasattr(cfg, "lr") and not cfg.lr > 0:
+        raise UserError(f"lr={cfg.lr}: must be positive")
+    for k in ("gamma", "gae_tau"):
+        if hasattr(cfg, k) and not 0 <= getattr(cfg, k) <= 1:
+            raise UserError(f"{k}={getattr(cfg, k)}: must be in [0, 1]")
+    for k in ("entropy_coef", "value_coef", "partial_reward_scale", "max_grad_norm", "eval_every"):
+        if hasattr(cfg, k) and getattr(cfg, k) < 0:
+            raise UserError(f"{k}={getattr(cfg, k)}: must not be negative")
+    if hasattr(cfg, "model") and cfg.model not in MODELS:
+        raise UserError(f"unknown model {cfg.model!r}: models are {', '.join(MODELS)}" + closest(cfg.model, MODELS))
+    if hasattr(cfg, "split"):
+        from zson_jax.vocab import parse_split
+
+        parse_split(cfg.split)
+
+
+def to_dict(cfg) -> dict:
+    return dataclasses.asdict(cfg)

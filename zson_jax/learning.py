@@ -1,0 +1,183 @@
+"""Synchronous A2C for SSNet, PureJaxRL style: `make_train(static)` gives pure functions of a PRNG key and
+traced hyperparameters; one update = a T-step rollout of N vmapped environments, GAE, the loss and its
+gradient, the optimizer; `chunk` scans many updates per host call and reduces their metrics in the scan.
+
+Loss (SAVN / SSNet A3C, on batch means): policy -log pi(a) * A, value value_coef * 0.5 (R - V)^2,
+minus entropy_coef * entropy. A is GAE(gamma, tau); it bootstraps from V(s_T) where an episode was cut by
+the step limit (truncation) or by the end of the rollout, and from 0 where it ended with Done.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from zson_jax import env as E
+from zson_jax.models import SSNet
+from zson_jax.scenes import NUM_ACTIONS
+
+METRIC_KEYS = ("episodes", "successes", "spl", "length", "steps", "reward", "loss", "policy_loss", "value_loss",
+               "entropy", "grad_norm", "updates")
+
+
+@dataclasses.dataclass(frozen=True)
+class StaticConfig:
+    """Everything that fixes shapes or code paths (a change recompiles)."""
+
+    env: E.EnvConfig
+    num_envs: int = 256
+    rollout_steps: int = 20
+    self_attention: bool = True
+    max_grad_norm: float = 100.0
+    updates_per_call: int = 10
+
+
+@struct.dataclass
+class HParams:
+    """Traced hyperparameters: vmap over them for a sweep in one compiled program."""
+
+    lr: jax.Array
+    entropy_coef: jax.Array
+    value_coef: jax.Array
+    gamma: jax.Array
+    gae_tau: jax.Array
+    partial_reward_scale: jax.Array
+
+    @classmethod
+    def make(cls, lr=7e-4, entropy_coef=0.01, value_coef=0.5, gamma=0.99, gae_tau=1.0, partial_reward_scale=1.0):
+        f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        return cls(f(lr), f(entropy_coef), f(value_coef), f(gamma), f(gae_tau), f(partial_reward_scale))
+
+
+@struct.dataclass
+class Runner:
+    params: dict
+    opt_state: optax.OptState
+    env_state: E.EnvState
+    obs: jax.Array  # (N, n, 5) current observation
+    first: jax.Array  # (N,) the current observation starts an episode
+    carry: tuple  # LSTM (c, h), before the reset for `first`
+    prev_probs: jax.Array  # (N, 6)
+    key: jax.Array
+    updates: jax.Array
+
+
+def optimizer(max_grad_norm):
+    # Adam with amsgrad, eps 1e-3, as released; the learning rate is applied outside so that it can be traced.
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.scale_by_amsgrad(eps=1e-3))
+
+
+def reset_where(first, tree):
+    """Zero the rows of `tree` whose episode starts now (Stoix ScannedRNN style)."""
+    return jax.tree.map(lambda x: jnp.where(first.reshape((-1,) + (1,) * (x.ndim - 1)), jnp.zeros_like(x), x), tree)
+
+
+def gae(rewards, values, next_values, dones, gamma, tau):
+    """Generalised advantage estimation over (T, N) arrays. next_values already holds V(s_{t+1}) for a
+    continuing or truncated step and 0 for a terminated one; dones cut the recursion at episode ends."""
+    deltas = rewards + gamma * next_values - values
+
+    def back(acc, x):
+        delta, done = x
+        acc = delta + gamma * tau * (1.0 - done) * acc
+        return acc, acc
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(values[0]), (deltas, dones.astype(values.dtype)), reverse=True)
+    return adv, adv + values
+
+
+def make_train(static: StaticConfig):
+    model = SSNet(self_attention=static.self_attention)
+    tx = optimizer(static.max_grad_norm)
+    N, T = static.num_envs, static.rollout_steps
+    ecfg = static.env
+
+    def policy(params, carry, obs, first, prev_probs):
+        carry, prev_probs = reset_where(first, (carry, prev_probs))
+        carry, logits, value = model.apply(params, carry, obs, prev_probs)
+        return carry, logits, value, prev_probs
+
+    def init(key, hp: HParams, env_params: E.EnvParams) -> Runner:
+        k_init, k_env, key = jax.random.split(key, 3)
+        carry = SSNet.initial_carry(N)
+        env_state, obs = jax.vmap(E.reset, in_axes=(None, None, 0))(ecfg, env_params, jax.random.split(k_env, N))
+        params = model.init(k_init, carry, obs, jnp.zeros((N, NUM_ACTIONS)))
+        return Runner(params=params, opt_state=tx.init(params), env_state=env_state, obs=obs,
+                      first=jnp.ones(N, bool), carry=carry, prev_probs=jnp.zeros((N, NUM_ACTIONS)), key=key,
+                      updates=jnp.zeros((), jnp.int32))
+
+    def update(runner: Runner, hp: HParams, env_params: E.EnvParams):
+        env_params = env_params.replace(partial_reward_scale=hp.partial_reward_scale)
+        params = runner.params
+
+        def env_step(c, _):
+            r, acc = c
+            key, k_act, k_env = jax.random.split(r.key, 3)
+            carry, logits, value, pp = policy(params, r.carry, r.obs, r.first, r.prev_probs)
+            action = jax.random.categorical(k_act, logits)
+            probs = jax.nn.softmax(logits)
+            env_state, obs, reward, done, info = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0, None))(
+                ecfg, env_params, r.env_state, action, jax.random.split(k_env, N), True)
+            # V of the state an episode was truncated in (its observation before the auto-reset)
+            _, _, v_term = model.apply(params, carry, info["terminal_obs"], probs)
+            tr = {"obs": r.obs, "first": r.first, "prev_probs": pp, "action": action, "reward": reward,
+                  "done": done, "terminated": info["terminated"], "truncated": info["truncated"], "value": value,
+                  "v_term": v_term}
+            d = done.astype(jnp.float32)
+            acc = {"episodes": acc["episodes"] + d.sum(), "successes": acc["successes"] + info["success"].sum(),
+                   "spl": acc["spl"] + (info["spl"] * d).sum(), "length": acc["length"] + (info["length"] * d).sum(),
+                   "reward": acc["reward"] + reward.sum()}
+            r = r.replace(env_state=env_state, obs=obs, first=done, carry=carry, prev_probs=probs, key=key)
+            return (r, acc), tr
+
+        zero = jnp.zeros((), jnp.float32)
+        acc0 = {k: zero for k in ("episodes", "successes", "spl", "length", "reward")}
+        (r, acc), tr = jax.lax.scan(env_step, (runner, acc0), None, length=T)
+        _, _, last_value, _ = policy(params, r.carry, r.obs, r.first, r.prev_probs)
+        following = jnp.concatenate([tr["value"][1:], last_value[None]])
+        next_values = jnp.where(tr["truncated"], tr["v_term"], jnp.where(tr["terminated"], 0.0, following))
+        adv, returns = gae(tr["reward"], tr["value"], next_values, tr["done"], hp.gamma, hp.gae_tau)
+        adv, returns = jax.lax.stop_gradient((adv, returns))
+
+        def loss_fn(p):
+            def f(carry, x):
+                carry, logits, value, _ = policy(p, carry, x["obs"], x["first"], x["prev_probs"])
+                return carry, (logits, value)
+
+            # the rollout's initial carry, reset on the same flags as in the rollout
+            _, (logits, values) = jax.lax.scan(f, runner.carry, tr)
+            logp = jax.nn.log_softmax(logits)
+            logp_a = jnp.take_along_axis(logp, tr["action"][..., None], -1)[..., 0]
+            entropy = -(jnp.exp(logp) * logp).sum(-1).mean()
+            pg = -(logp_a * adv).mean()
+            vl = 0.5 * ((returns - values) ** 2).mean()
+            return pg + hp.value_coef * vl - hp.entropy_coef * entropy, (pg, vl, entropy)
+
+        (loss, (pg, vl, ent)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt_state = tx.update(grads, runner.opt_state, params)
+        params = optax.apply_updates(params, jax.tree.map(lambda u: -hp.lr * u, updates))
+        r = r.replace(params=params, opt_state=opt_state, updates=runner.updates + 1)
+        metrics = dict(acc, steps=jnp.asarray(N * T, jnp.float32), loss=loss, policy_loss=pg, value_loss=vl,
+                       entropy=ent, grad_norm=optax.global_norm(grads), updates=jnp.ones((), jnp.float32))
+        return r, metrics
+
+    def chunk(runner: Runner, hp: HParams, env_params: E.EnvParams, num_updates: int = static.updates_per_call):
+        """`num_updates` updates in one scan; metrics summed over them (divide by `updates` for means)."""
+
+        def body(r, _):
+            r, m = update(r, hp, env_params)
+            return r, m
+
+        runner, ms = jax.lax.scan(body, runner, None, length=num_updates)
+        return runner, jax.tree.map(lambda x: x.sum(0), ms)
+
+    def train(key, hp: HParams, env_params: E.EnvParams, num_updates: int):
+        """The whole training as one pure function: vmap it over keys and hyperparameters for a sweep."""
+        runner = init(key, hp, env_params)
+        return chunk(runner, hp, env_params, num_updates)
+
+    return init, update, chunk, train, model
