@@ -77,14 +77,15 @@ def test_ssnet_attention_matches_numpy():
     a = np.exp(s - s.max(-1, keepdims=True))
     a /= a.sum(-1, keepdims=True)
     x = np.concatenate([(a @ v).reshape(B, -1), np.zeros((B, 6))], -1)
-    assert p["lstm"]["ii"]["kernel"].shape == (5 * n + 6, 512)
-    # the LSTM's input gate pre-activation from our x equals flax's on the same input
+    assert p["lstm"]["kernel"].shape == (5 * n + 6 + 512, 4 * 512)
     carry, logits, value = model.apply(params, SSNet.initial_carry(B), obs, jnp.zeros((B, 6)))
     chex.assert_shape([logits, value], [(B, 6), (B,)])
-    i_gate = x @ p["lstm"]["ii"]["kernel"] + p["lstm"]["hi"]["bias"]
-    g_gate = np.tanh(x @ p["lstm"]["ig"]["kernel"] + p["lstm"]["hg"]["bias"])
-    c = 1 / (1 + np.exp(-i_gate)) * g_gate  # c0 = 0
+    z = np.concatenate([x, np.zeros((B, 512))], -1) @ p["lstm"]["kernel"] + p["lstm"]["bias"]
+    i, f, g, o = np.split(z, 4, -1)
+    sig = lambda u: 1 / (1 + np.exp(-u))  # noqa: E731
+    c = sig(i) * np.tanh(g)  # c0 = 0
     np.testing.assert_allclose(carry[0], c, atol=1e-5)
+    np.testing.assert_allclose(carry[1], sig(o) * np.tanh(c), atol=1e-5)
 
 
 @pytest.fixture(scope="module")
