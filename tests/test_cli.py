@@ -119,3 +119,30 @@ def test_nan_in_training_stops_with_last_good_checkpoint(tmp_path):
     r = run("zson_jax.train", *TINY, "total_episodes=400", "lr=1e30", f"out_dir={d}")
     assert_user_error(r, "NaN or inf in training at update")
     assert (d / "checkpoints").exists() and not (d / "eval.json").exists()
+
+
+def test_bench_prints_one_json_line():
+    r = run("zson_jax.bench", "num_envs=8", "rollout_steps=4", "updates_per_call=2", "env_steps_per_call=10",
+            "repeats=1", "matmul_size=256")
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    for k in ("env_sps", "train_sps", "num_envs", "rollout_steps", "compile_s", "peak_rss_mb", "flops_per_step",
+              "matmul_gflops", "mfu"):
+        assert k in out and out[k] >= 0, k
+    assert out["num_envs"] == 8 and out["flops_per_step"] > 1e6  # an LSTM 512 forward alone is ~4 MFLOP
+    assert_user_error(run("zson_jax.bench", "num_envs=x"), "expected a value of type int")
+
+
+def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
+    d = tmp_path / "int"
+    p = subprocess.Popen([sys.executable, "-m", "zson_jax.train", *TINY, "total_episodes=100000", f"out_dir={d}"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and not ((d / "metrics.jsonl").exists() and (d / "metrics.jsonl").read_text()):
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 130 and "interrupted: checkpoint" in err and "Traceback" not in err, err[-2000:]
+    saved = int(err.split("interrupted: checkpoint ")[1].split()[0])
+    steps = [int(c.name) for c in (d / "checkpoints").iterdir() if c.name.isdigit()]
+    assert saved in steps and saved == json.loads((d / "metrics.jsonl").read_text().splitlines()[-1])["update"]

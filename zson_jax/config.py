@@ -35,6 +35,7 @@ class TrainConfig:
     eval_every: int = 0  # training episodes between evaluations on the test scenes; 0: only at the end
     eval_episodes_per_room: int = 250
     eval_seed: int = 0  # fixes the evaluation episode list
+    devices: int = 1  # data parallelism: shard the environments over this many devices (0: all)
     glove: str = ""  # a GloVe text file; empty: the packaged 106 vectors
     out_dir: str = "runs/default"
     resume: bool = False
@@ -42,13 +43,14 @@ class TrainConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # A short real run: about 10 minutes on 2 CPU cores (see README).
-    "quick": {"num_envs": 128, "rollout_steps": 20, "total_episodes": 150_000, "lr": 1e-3,
+    # A short real run: about 8 minutes on 2 CPU cores (see README).
+    "quick": {"num_envs": 128, "rollout_steps": 20, "total_episodes": 100_000, "lr": 1e-3,
               "eval_episodes_per_room": 100, "checkpoint_every": 100},
 }
 
-# Keys whose change does not alter what a run computes (resuming with them changed is allowed).
-RUN_INDEPENDENT = {"out_dir", "resume", "eval_every", "updates_per_call", "checkpoint_every"}
+# Keys whose change does not alter what a run computes up to its end (resuming with them changed is allowed):
+# total_episodes only says where to stop, so a finished run can be extended with resume=true.
+RUN_INDEPENDENT = {"out_dir", "resume", "eval_every", "checkpoint_every", "total_episodes"}
 
 
 def parse_overrides(cls, argv: list[str]):
@@ -94,6 +96,14 @@ def validate(cfg):
     for k in ("gamma", "gae_tau"):
         if hasattr(cfg, k) and not 0 <= getattr(cfg, k) <= 1:
             raise UserError(f"{k}={getattr(cfg, k)}: must be in [0, 1]")
+    if hasattr(cfg, "devices"):
+        import jax
+
+        n = cfg.devices or len(jax.devices())
+        if cfg.devices < 0 or n > len(jax.devices()):
+            raise UserError(f"devices={cfg.devices}: this machine has {len(jax.devices())} device(s)")
+        if cfg.num_envs % n:
+            raise UserError(f"num_envs={cfg.num_envs} does not split evenly over {n} devices")
     for k in ("entropy_coef", "value_coef", "partial_reward_scale", "max_grad_norm", "eval_every"):
         if hasattr(cfg, k) and getattr(cfg, k) < 0:
             raise UserError(f"{k}={getattr(cfg, k)}: must not be negative")

@@ -162,7 +162,7 @@ def make_train(static: StaticConfig):
         params = optax.apply_updates(params, jax.tree.map(lambda u: -hp.lr * u, updates))
         r = r.replace(params=params, opt_state=opt_state, updates=runner.updates + 1)
         metrics = dict(acc, steps=jnp.asarray(N * T, jnp.float32), loss=loss, policy_loss=pg, value_loss=vl,
-                       entropy=ent, grad_norm=optax.global_norm(grads), updates=jnp.ones((), jnp.float32))
+                       entropy=ent, grad_norm=optax.tree.norm(grads), updates=jnp.ones((), jnp.float32))
         return r, metrics
 
     def chunk(runner: Runner, hp: HParams, env_params: E.EnvParams, num_updates: int = static.updates_per_call):
@@ -181,3 +181,25 @@ def make_train(static: StaticConfig):
         return chunk(runner, hp, env_params, num_updates)
 
     return init, update, chunk, train, model
+
+
+def shard_runner(runner: Runner, mesh) -> Runner:
+    """Data parallelism with jax.sharding: the environment batch (every per-env array) is split over the
+    mesh's `data` axis, parameters and optimizer state are replicated. Under jit, GSPMD then runs each
+    device's environments locally and all-reduces the batch-mean gradients, so one program serves one
+    device, several, or several hosts (after `jax.distributed.initialize()`, with a mesh over all devices)."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    batch = NamedSharding(mesh, PartitionSpec("data"))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    put = lambda tree, s: jax.tree.map(lambda x: jax.device_put(x, s), tree)  # noqa: E731
+    return runner.replace(params=put(runner.params, replicated), opt_state=put(runner.opt_state, replicated),
+                          env_state=put(runner.env_state, batch), obs=put(runner.obs, batch),
+                          first=put(runner.first, batch), carry=put(runner.carry, batch),
+                          prev_probs=put(runner.prev_probs, batch), key=put(runner.key, replicated),
+                          updates=put(runner.updates, replicated))
+
+
+def data_mesh(num_devices: int | None = None):
+    devices = jax.devices()[:num_devices] if num_devices else jax.devices()
+    return jax.sharding.Mesh(devices, ("data",))

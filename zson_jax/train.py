@@ -160,10 +160,14 @@ def run(cfg: TrainConfig) -> dict:
     chunk = jax.jit(ex.chunk)
     runner = init(key, ex.hp, ex.env_params)
     host = {"updates": 0, "episodes": 0, "env_steps": 0}
+    if cfg.devices != 1:  # data parallelism over a `data` mesh axis (see learning.shard_runner)
+        runner = Lr.shard_runner(runner, Lr.data_mesh(cfg.devices or None))
     ckpt = Checkpoints(out / "checkpoints")
     metrics_path = out / "metrics.jsonl"
     if cfg.resume and ckpt.latest() is not None:
         step, runner, host = ckpt.restore(runner, host)
+        if cfg.devices != 1:
+            runner = Lr.shard_runner(runner, Lr.data_mesh(cfg.devices or None))
         lines = metrics_path.read_text().splitlines() if metrics_path.exists() else []
         kept = [ln for ln in lines if ln.strip() and json.loads(ln)["update"] <= host["updates"]]
         atomic_write(metrics_path, "".join(ln + "\n" for ln in kept))  # drop lines past the checkpoint
