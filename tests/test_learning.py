@@ -121,3 +121,15 @@ def test_update_shapes_and_finite(small):
     assert set(Lr.METRIC_KEYS) <= set(m)
     assert all(np.isfinite(float(v)) for v in m.values())
     assert int(r2.updates) == 1 and float(m["steps"]) == 20
+
+
+def test_counted_flops_match_xla_cost_analysis():
+    from zson_jax.models import forward_flops
+
+    n, B = 93, 8
+    model = SSNet()
+    args = (SSNet.initial_carry(B), jnp.zeros((B, n, 5)), jnp.zeros((B, 6)))
+    params = model.init(jax.random.PRNGKey(0), *args)
+    cost = jax.jit(model.apply).lower(params, *args).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    assert cost["flops"] == pytest.approx(B * forward_flops(n), rel=0.05)

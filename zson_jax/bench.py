@@ -2,6 +2,7 @@
 
 env_sps: random actions through `env.step` (observations built, auto-reset) over num_envs environments.
 train_sps: the full A2C update loop with the paper-size SSNet (rollout, loss, gradient, optimizer).
+flops_per_step: counted from the layer sizes (models.forward_flops), 4 forward-equivalents per step.
 Compilation and a warm-up call are timed apart from the rates.
 """
 
@@ -20,6 +21,7 @@ from zson_jax import env as E
 from zson_jax import learning as Lr
 from zson_jax.config import parse_overrides
 from zson_jax.errors import UserError
+from zson_jax.models import forward_flops
 from zson_jax.scenes import NUM_ACTIONS, load_bank
 from zson_jax.vocab import parse_split
 
@@ -88,9 +90,9 @@ def main(argv=None) -> int:
     runner = jax.jit(init)(jax.random.PRNGKey(0), hp, ep)
     compiled, train_compile, train_dt = timed(chunk, runner, hp, ep, repeats=cfg.repeats)
     steps = N * cfg.rollout_steps * cfg.updates_per_call
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops_per_step = float(cost.get("flops", 0.0)) / steps if cost else 0.0
+    # Counted, not from XLA's cost analysis (which counts a scan body once, not once per iteration):
+    # per env step the rollout's forward, the forward for V of a truncated state, and the backward (2x).
+    flops_per_step = 4 * forward_flops(len(split.rows))
     gf = matmul_gflops(cfg.matmul_size, cfg.repeats)
     train_sps = steps / train_dt
     out = {"device": jax.devices()[0].device_kind, "num_envs": N, "rollout_steps": cfg.rollout_steps,

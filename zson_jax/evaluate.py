@@ -165,7 +165,10 @@ def main(argv=None) -> int:
         run_dir = Path(ecfg.run_dir)
         if not ecfg.run_dir or not (run_dir / "config.json").exists():
             raise UserError(f"run_dir={ecfg.run_dir!r} is not a run directory (no config.json)")
-        cfg = TrainConfig(**json.loads((run_dir / "config.json").read_text()))
+        try:
+            cfg = TrainConfig(**json.loads((run_dir / "config.json").read_text()))
+        except (TypeError, ValueError) as e:
+            raise UserError(f"{run_dir / 'config.json'} is not a zson_jax training config: {e}")
         ex = Experiment(cfg)
         ckpt = Checkpoints(run_dir / "checkpoints")
         steps = ckpt.mngr.all_steps()
@@ -174,9 +177,8 @@ def main(argv=None) -> int:
         if ecfg.checkpoint >= 0 and ecfg.checkpoint not in steps:
             raise UserError(f"checkpoint={ecfg.checkpoint} not found; available: {', '.join(map(str, steps))}")
         runner = jax.jit(ex.init)(jax.random.PRNGKey(cfg.seed), ex.hp, ex.env_params)
-        if ecfg.checkpoint >= 0:
-            ckpt.latest = lambda: ecfg.checkpoint
-        step, runner, _ = ckpt.restore(runner, {"updates": 0, "episodes": 0, "env_steps": 0})
+        step, runner, _ = ckpt.restore(runner, {"updates": 0, "episodes": 0, "env_steps": 0},
+                                       ecfg.checkpoint if ecfg.checkpoint >= 0 else None)
         episodes = ex.episodes(ecfg.episodes_per_room, ecfg.seed)
         save_episodes(run_dir / "episodes.json", episodes)
         res = ex.evaluate(runner.params, episodes, seed=ecfg.seed)

@@ -112,54 +112,50 @@ def make_train(static: StaticConfig):
 
     def update(runner: Runner, hp: HParams, env_params: E.EnvParams):
         env_params = env_params.replace(partial_reward_scale=hp.partial_reward_scale)
-        params = runner.params
+        sg = jax.lax.stop_gradient
 
-        def env_step(c, _):
-            r, acc = c
-            key, k_act, k_env = jax.random.split(r.key, 3)
-            carry, logits, value, pp = policy(params, r.carry, r.obs, r.first, r.prev_probs)
-            action = jax.random.categorical(k_act, logits)
-            probs = jax.nn.softmax(logits)
-            env_state, obs, reward, done, info = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0, None))(
-                ecfg, env_params, r.env_state, action, jax.random.split(k_env, N), True)
-            # V of the state an episode was truncated in (its observation before the auto-reset)
-            _, _, v_term = model.apply(params, carry, info["terminal_obs"], probs)
-            tr = {"obs": r.obs, "first": r.first, "prev_probs": pp, "action": action, "reward": reward,
-                  "done": done, "terminated": info["terminated"], "truncated": info["truncated"], "value": value,
-                  "v_term": v_term}
-            d = done.astype(jnp.float32)
-            acc = {"episodes": acc["episodes"] + d.sum(), "successes": acc["successes"] + info["success"].sum(),
-                   "spl": acc["spl"] + (info["spl"] * d).sum(), "length": acc["length"] + (info["length"] * d).sum(),
-                   "reward": acc["reward"] + reward.sum()}
-            r = r.replace(env_state=env_state, obs=obs, first=done, carry=carry, prev_probs=probs, key=key)
-            return (r, acc), tr
+        def rollout_loss(params):
+            """The rollout itself is differentiated: its forward pass serves the loss (no second pass).
+            Gradients flow through the LSTM carry over the T steps, from the rollout's initial carry."""
 
-        zero = jnp.zeros((), jnp.float32)
-        acc0 = {k: zero for k in ("episodes", "successes", "spl", "length", "reward")}
-        (r, acc), tr = jax.lax.scan(env_step, (runner, acc0), None, length=T)
-        _, _, last_value, _ = policy(params, r.carry, r.obs, r.first, r.prev_probs)
-        following = jnp.concatenate([tr["value"][1:], last_value[None]])
-        next_values = jnp.where(tr["truncated"], tr["v_term"], jnp.where(tr["terminated"], 0.0, following))
-        adv, returns = gae(tr["reward"], tr["value"], next_values, tr["done"], hp.gamma, hp.gae_tau)
-        adv, returns = jax.lax.stop_gradient((adv, returns))
+            def env_step(c, _):
+                r, acc = c
+                key, k_act, k_env = jax.random.split(r.key, 3)
+                carry, logits, value, pp = policy(params, r.carry, r.obs, r.first, r.prev_probs)
+                action = jax.random.categorical(k_act, sg(logits))
+                probs = jax.nn.softmax(sg(logits))
+                env_state, obs, reward, done, info = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0, None))(
+                    ecfg, env_params, r.env_state, action, jax.random.split(k_env, N), True)
+                # V of the state an episode was truncated in (its observation before the auto-reset)
+                _, _, v_term = model.apply(sg(params), sg(carry), info["terminal_obs"], probs)
+                tr = {"logits": logits, "value": value, "action": action, "reward": reward, "done": done,
+                      "terminated": info["terminated"], "truncated": info["truncated"], "v_term": v_term}
+                d = done.astype(jnp.float32)
+                acc = {"episodes": acc["episodes"] + d.sum(), "successes": acc["successes"] + info["success"].sum(),
+                       "spl": acc["spl"] + (info["spl"] * d).sum(),
+                       "length": acc["length"] + (info["length"] * d).sum(), "reward": acc["reward"] + reward.sum()}
+                r = r.replace(env_state=env_state, obs=obs, first=done, carry=carry, prev_probs=probs, key=key)
+                return (r, acc), tr
 
-        def loss_fn(p):
-            def f(carry, x):
-                carry, logits, value, _ = policy(p, carry, x["obs"], x["first"], x["prev_probs"])
-                return carry, (logits, value)
-
-            # the rollout's initial carry, reset on the same flags as in the rollout
-            _, (logits, values) = jax.lax.scan(f, runner.carry, tr)
-            logp = jax.nn.log_softmax(logits)
+            zero = jnp.zeros((), jnp.float32)
+            acc0 = {k: zero for k in ("episodes", "successes", "spl", "length", "reward")}
+            (r, acc), tr = jax.lax.scan(env_step, (runner, acc0), None, length=T)
+            r = r.replace(carry=sg(r.carry))
+            _, _, last_value, _ = policy(sg(params), r.carry, r.obs, r.first, r.prev_probs)
+            values = tr["value"]
+            following = jnp.concatenate([sg(values[1:]), last_value[None]])
+            next_values = jnp.where(tr["truncated"], tr["v_term"], jnp.where(tr["terminated"], 0.0, following))
+            adv, returns = sg(gae(tr["reward"], sg(values), next_values, tr["done"], hp.gamma, hp.gae_tau))
+            logp = jax.nn.log_softmax(tr["logits"])
             logp_a = jnp.take_along_axis(logp, tr["action"][..., None], -1)[..., 0]
             entropy = -(jnp.exp(logp) * logp).sum(-1).mean()
             pg = -(logp_a * adv).mean()
             vl = 0.5 * ((returns - values) ** 2).mean()
-            return pg + hp.value_coef * vl - hp.entropy_coef * entropy, (pg, vl, entropy)
+            return pg + hp.value_coef * vl - hp.entropy_coef * entropy, (r, acc, pg, vl, entropy)
 
-        (loss, (pg, vl, ent)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        updates, opt_state = tx.update(grads, runner.opt_state, params)
-        params = optax.apply_updates(params, jax.tree.map(lambda u: -hp.lr * u, updates))
+        (loss, (r, acc, pg, vl, ent)), grads = jax.value_and_grad(rollout_loss, has_aux=True)(runner.params)
+        updates, opt_state = tx.update(grads, runner.opt_state, runner.params)
+        params = optax.apply_updates(runner.params, jax.tree.map(lambda u: -hp.lr * u, updates))
         r = r.replace(params=params, opt_state=opt_state, updates=runner.updates + 1)
         metrics = dict(acc, steps=jnp.asarray(N * T, jnp.float32), loss=loss, policy_loss=pg, value_loss=vl,
                        entropy=ent, grad_norm=optax.tree.norm(grads), updates=jnp.ones((), jnp.float32))

@@ -73,3 +73,11 @@ class SSNet(nn.Module):
     def initial_carry(batch: int, hidden: int = HIDDEN):
         z = jnp.zeros((batch, hidden), jnp.float32)
         return (z, z)
+
+
+def forward_flops(n: int, self_attention: bool = True, hidden: int = HIDDEN) -> int:
+    """Multiply-adds x 2 of one SSNet forward step for one environment (n input rows)."""
+    att = (3 * n * 5 * 5 + 2 * n * n * 5) * 2 if self_attention else 0
+    lstm = (5 * n + NUM_ACTIONS + hidden) * 4 * hidden * 2
+    heads = hidden * (NUM_ACTIONS + 1) * 2
+    return att + lstm + heads

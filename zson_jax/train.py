@@ -96,10 +96,10 @@ class Checkpoints:
         self.mngr.save(step, args=self.ocp.args.StandardSave(tree))
         self.mngr.wait_until_finished()
 
-    def restore(self, template_runner, host_template: dict):
+    def restore(self, template_runner, host_template: dict, step: int | None = None):
         from flax import serialization
 
-        step = self.latest()
+        step = self.latest() if step is None else step
         target = {"runner": serialization.to_state_dict(template_runner),
                   "host": {k: np.asarray(v) for k, v in host_template.items()}}
         abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), target)
