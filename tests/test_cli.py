@@ -108,6 +108,10 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     p.send_signal(signal.SIGKILL)
     p.wait()
     assert not (killed / "eval.json").exists(), "the run finished before it could be killed"
+    # as if the kill had also hit a checkpoint write: orbax's unfinished directory must be ignored
+    half = ck / "9998.orbax-checkpoint-tmp-1"
+    half.mkdir()
+    (half / "_CHECKPOINT_METADATA").write_text("{trunc")
     r = run("zson_jax.train", *args, f"out_dir={killed}", "resume=true")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "resumed from checkpoint" in r.stderr

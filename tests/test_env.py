@@ -171,3 +171,16 @@ def test_L_on_hand_made_scene(tiny):
             seen |= set(layer)
             d += 1
         assert L[start] == d + 1
+
+
+def test_sr_and_spl_metrics_against_hand_computation():
+    from zson_jax.evaluate import metrics
+
+    split = parse_split("18_4")
+    # four seen episodes in two rooms: L = 3, 6, 1, 8; lengths 3, 12, 5, 8; successes 1, 1, 0, 1
+    ep = {"group": np.array([1, 1, 1, 1]), "room": np.array([0, 0, 1, 1]), "L": np.array([3, 6, 1, 8])}
+    res = metrics(ep, np.array([True, True, False, True]), np.array([3, 12, 5, 8]), split)
+    assert res["unseen"] is None
+    assert res["seen"]["L>=1"] == {"SR": 75.0, "SPL": round(100 * (1 + 0.5 + 0 + 1) / 4, 2), "episodes": 4}
+    assert res["seen"]["L>=5"] == {"SR": 100.0, "SPL": 75.0, "episodes": 2}
+    assert res["seen"]["by_room"]["Kitchen"] == {"SR": 100.0, "SPL": 75.0}

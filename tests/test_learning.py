@@ -133,3 +133,23 @@ def test_counted_flops_match_xla_cost_analysis():
     cost = jax.jit(model.apply).lower(params, *args).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     assert cost["flops"] == pytest.approx(B * forward_flops(n), rel=0.05)
+
+
+def test_a2c_loss_against_numpy():
+    rng = np.random.default_rng(5)
+    T, N = 4, 3
+    logits, values = rng.normal(size=(T, N, 6)), rng.normal(size=(T, N))
+    actions, adv, ret = rng.integers(0, 6, (T, N)), rng.normal(size=(T, N)), rng.normal(size=(T, N))
+    loss, (pg, vl, ent) = Lr.a2c_loss(jnp.asarray(logits), jnp.asarray(values), jnp.asarray(actions),
+                                      jnp.asarray(adv), jnp.asarray(ret), 0.5, 0.01)
+    p = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
+    ref_pg = -np.mean(np.log(p[np.arange(T)[:, None], np.arange(N)[None], actions]) * adv)
+    ref_vl = 0.5 * np.mean((ret - values) ** 2)
+    ref_ent = np.mean(-(p * np.log(p)).sum(-1))
+    np.testing.assert_allclose([pg, vl, ent], [ref_pg, ref_vl, ref_ent], rtol=1e-5)
+    np.testing.assert_allclose(loss, ref_pg + 0.5 * ref_vl - 0.01 * ref_ent, rtol=1e-5)
+    # the policy gradient pushes log pi(a) along A: d loss / d logits = -(onehot(a) - p) A / (T N) + ...
+    g = jax.grad(lambda lg: Lr.a2c_loss(lg, jnp.asarray(values), jnp.asarray(actions), jnp.asarray(adv),
+                                        jnp.asarray(ret), 0.5, 0.0)[0])(jnp.asarray(logits))
+    onehot = np.eye(6)[actions]
+    np.testing.assert_allclose(g, -(onehot - p) * adv[..., None] / (T * N), rtol=1e-4, atol=1e-7)

@@ -43,8 +43,9 @@ class TrainConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # A short real run: about 8 minutes on 2 CPU cores (see README).
-    "quick": {"num_envs": 128, "rollout_steps": 20, "total_episodes": 100_000, "lr": 1e-3,
+    # A short real run: about 9 minutes on 2 CPU cores (see README). 64 environments give 2.2x more updates
+    # per second than 128 at nearly the same env steps/s, which is what learning speed is bound by here.
+    "quick": {"num_envs": 64, "rollout_steps": 20, "total_episodes": 120_000, "lr": 1e-3,
               "eval_episodes_per_room": 100, "checkpoint_every": 100},
 }
 

@@ -90,6 +90,16 @@ def gae(rewards, values, next_values, dones, gamma, tau):
     return adv, adv + values
 
 
+def a2c_loss(logits, values, actions, adv, returns, value_coef, entropy_coef):
+    """Batch-mean A2C loss over (T, N): -log pi(a) A + value_coef * 0.5 (R - V)^2 - entropy_coef * H."""
+    logp = jax.nn.log_softmax(logits)
+    logp_a = jnp.take_along_axis(logp, actions[..., None], -1)[..., 0]
+    entropy = -(jnp.exp(logp) * logp).sum(-1).mean()
+    pg = -(logp_a * adv).mean()
+    vl = 0.5 * ((returns - values) ** 2).mean()
+    return pg + value_coef * vl - entropy_coef * entropy, (pg, vl, entropy)
+
+
 def make_train(static: StaticConfig):
     model = SSNet(self_attention=static.self_attention)
     tx = optimizer(static.max_grad_norm)
@@ -146,12 +156,9 @@ def make_train(static: StaticConfig):
             following = jnp.concatenate([sg(values[1:]), last_value[None]])
             next_values = jnp.where(tr["truncated"], tr["v_term"], jnp.where(tr["terminated"], 0.0, following))
             adv, returns = sg(gae(tr["reward"], sg(values), next_values, tr["done"], hp.gamma, hp.gae_tau))
-            logp = jax.nn.log_softmax(tr["logits"])
-            logp_a = jnp.take_along_axis(logp, tr["action"][..., None], -1)[..., 0]
-            entropy = -(jnp.exp(logp) * logp).sum(-1).mean()
-            pg = -(logp_a * adv).mean()
-            vl = 0.5 * ((returns - values) ** 2).mean()
-            return pg + hp.value_coef * vl - hp.entropy_coef * entropy, (r, acc, pg, vl, entropy)
+            loss, (pg, vl, entropy) = a2c_loss(tr["logits"], values, tr["action"], adv, returns, hp.value_coef,
+                                               hp.entropy_coef)
+            return loss, (r, acc, pg, vl, entropy)
 
         (loss, (r, acc, pg, vl, ent)), grads = jax.value_and_grad(rollout_loss, has_aux=True)(runner.params)
         updates, opt_state = tx.update(grads, runner.opt_state, runner.params)
