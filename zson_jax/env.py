@@ -43,6 +43,7 @@ class EnvParams:
     bank: SceneBank
     cos: jax.Array  # (num_rows, 22) cosine similarity of each kept vocabulary row to each target
     row_of_vocab: jax.Array  # (102,) row of each vocabulary class, -1 if removed; entry 101 (= index -1) pads
+    row_slot: jax.Array  # (N, num_rows) int8: detection slot k of each kept row at each pose, -1 if not visible
     room_scenes: jax.Array  # (4, 20) training scenes of each room type usable for training, padded
     room_num_scenes: jax.Array  # (4,)
     slot_ok: jax.Array  # (S, 6) bool: slot is a seen target whose success is reachable
@@ -75,20 +76,26 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
         idx = np.flatnonzero(usable & (np.asarray(bank.room) == r))
         room_scenes[r, :len(idx)] = idx
         counts[r] = len(idx)
+    # Invert the per-pose detection lists once so that building an observation is a gather per row
+    # (a one-hot matmul or a scatter is several times slower on the CPU).
+    det_class = np.asarray(bank.det_class)
+    pose, slot = np.nonzero(det_class >= 0)
+    rows = row_of_vocab[det_class[pose, slot]]
+    keep = rows >= 0
+    row_slot = -np.ones((det_class.shape[0], len(split.rows)), np.int8)
+    row_slot[pose[keep], rows[keep]] = slot[keep]
     return EnvParams(bank=jax.tree.map(jnp.asarray, bank), cos=jnp.asarray(cos),
-                     row_of_vocab=jnp.asarray(row_of_vocab), room_scenes=jnp.asarray(room_scenes[:, :counts.max()]),
+                     row_of_vocab=jnp.asarray(row_of_vocab), row_slot=jnp.asarray(row_slot), room_scenes=jnp.asarray(room_scenes[:, :counts.max()]),
                      room_num_scenes=jnp.asarray(counts), slot_ok=jnp.asarray(slot_ok),
                      partial_reward_scale=jnp.asarray(partial_reward_scale, jnp.float32))
 
 
 def observe(params: EnvParams, pose, target):
     """(num_rows, 5) [v, xc, yc, area, CS] for one pose; rows of invisible classes are [0, 0, 0, 0, CS]."""
-    rows = params.row_of_vocab[params.bank.det_class[pose]]  # (K,), -1: pad or removed class
-    n = params.cos.shape[0]
-    onehot = (rows[:, None] == jnp.arange(n)[None]).astype(jnp.float32)  # (K, n); classes are unique per pose
-    feat = jnp.concatenate([jnp.ones_like(params.bank.det_feat[pose][:, :1]), params.bank.det_feat[pose]], -1)
-    det = onehot.T @ feat  # (n, 4): a gather of K rows written as a matmul, no scatter
-    return jnp.concatenate([det, params.cos[:, target][:, None]], -1)
+    slot = params.row_slot[pose].astype(jnp.int32)  # (n,), -1: not visible
+    seen = slot >= 0
+    feat = jnp.where(seen[:, None], params.bank.det_feat[pose][jnp.maximum(slot, 0)], 0.0)  # (n, 3)
+    return jnp.concatenate([seen[:, None].astype(jnp.float32), feat, params.cos[:, target][:, None]], -1)
 
 
 def visible_cs_max(params: EnvParams, pose, target):
