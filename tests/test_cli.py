@@ -150,3 +150,13 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
     saved = int(err.split("interrupted: checkpoint ")[1].split()[0])
     steps = [int(c.name) for c in (d / "checkpoints").iterdir() if c.name.isdigit()]
     assert saved in steps and saved == json.loads((d / "metrics.jsonl").read_text().splitlines()[-1])["update"]
+
+
+def test_ctrl_c_during_set_up_exits_cleanly(tmp_path):
+    p = subprocess.Popen([sys.executable, "-m", "zson_jax.train", *TINY, f"out_dir={tmp_path / 'early'}"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    time.sleep(3)  # imports, bank load or compilation: before or at the very start of the training loop
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130 and "Traceback" not in err, err[-2000:]
+    assert "interrupted" in err.strip().splitlines()[-1]

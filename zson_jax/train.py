@@ -253,6 +253,10 @@ def main(argv=None) -> int:
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # before the training loop (set-up, compilation): no update to save yet
+        print("interrupted before the first update (nothing to checkpoint); rerun with resume=true", file=sys.stderr)
+        sys.stderr.flush()
+        os._exit(130)  # skip interpreter teardown: XLA threads interrupted mid-compile can crash it
 
 
 if __name__ == "__main__":
