@@ -7,10 +7,9 @@ import numpy as np
 import pytest
 
 from conftest import make_scene, obj
-from zson_jax import geometry as geo
 from zson_jax.errors import UserError
 from zson_jax.ithor import check_grid, parse_objects
-from zson_jax.scenes import (NUM_HOR, UNREACHABLE, clean_positions, detections, pose_index, shortest_paths,
+from zson_jax.scenes import (UNREACHABLE, clean_positions, detections, pose_index, shortest_paths,
                              summary, transitions)
 from zson_jax.vocab import TARGETS, TRAIN_SCENES, VOCAB_INDEX
 
