@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from zson_jax import env as E
 from zson_jax import learning as Lr
 from zson_jax.config import parse_overrides
-from zson_jax.errors import UserError
+from zson_jax.errors import cli
 from zson_jax.models import forward_flops
 from zson_jax.scenes import NUM_ACTIONS, load_bank
 from zson_jax.vocab import parse_split
@@ -56,13 +56,10 @@ def matmul_gflops(n: int, repeats: int) -> float:
     return 2 * n ** 3 / dt / 1e9
 
 
-def main(argv=None) -> int:
-    try:
-        cfg = parse_overrides(BenchConfig, sys.argv[1:] if argv is None else argv)
-        split = parse_split(cfg.split)
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+@cli
+def main(argv) -> int:
+    cfg = parse_overrides(BenchConfig, argv)
+    split = parse_split(cfg.split)
     bank, _ = load_bank()
     ep = E.make_params(bank, split)
     ecfg = E.EnvConfig(num_rows=len(split.rows))

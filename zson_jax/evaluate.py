@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from zson_jax import env as E
+from zson_jax.errors import UserError, cli
 from zson_jax.models import SSNet
 from zson_jax.scenes import NUM_ACTIONS, SceneBank
 from zson_jax.vocab import ROOM_TYPES, TARGETS, Split
@@ -155,40 +156,36 @@ class EvalConfig:
     seed: int = 0  # fixes the episode list and the sampled actions
 
 
-def main(argv=None) -> int:
+@cli
+def main(argv) -> int:
     from zson_jax.config import TrainConfig, parse_overrides
-    from zson_jax.errors import UserError
     from zson_jax.train import Checkpoints, Experiment, atomic_write
 
+    ecfg = parse_overrides(EvalConfig, argv)
+    run_dir = Path(ecfg.run_dir)
+    if not ecfg.run_dir or not (run_dir / "config.json").exists():
+        raise UserError(f"run_dir={ecfg.run_dir!r} is not a run directory (no config.json)")
     try:
-        ecfg = parse_overrides(EvalConfig, sys.argv[1:] if argv is None else argv)
-        run_dir = Path(ecfg.run_dir)
-        if not ecfg.run_dir or not (run_dir / "config.json").exists():
-            raise UserError(f"run_dir={ecfg.run_dir!r} is not a run directory (no config.json)")
-        try:
-            cfg = TrainConfig(**json.loads((run_dir / "config.json").read_text()))
-        except (TypeError, ValueError) as e:
-            raise UserError(f"{run_dir / 'config.json'} is not a zson_jax training config: {e}")
-        ex = Experiment(cfg)
-        ckpt = Checkpoints(run_dir / "checkpoints")
-        steps = ckpt.mngr.all_steps()
-        if not steps:
-            raise UserError(f"no checkpoint in {run_dir / 'checkpoints'}")
-        if ecfg.checkpoint >= 0 and ecfg.checkpoint not in steps:
-            raise UserError(f"checkpoint={ecfg.checkpoint} not found; available: {', '.join(map(str, steps))}")
-        runner = jax.jit(ex.init)(jax.random.PRNGKey(cfg.seed), ex.hp, ex.env_params)
-        step, runner, _ = ckpt.restore(runner, {"updates": 0, "episodes": 0, "env_steps": 0},
-                                       ecfg.checkpoint if ecfg.checkpoint >= 0 else None)
-        episodes = ex.episodes(ecfg.episodes_per_room, ecfg.seed)
-        save_episodes(run_dir / "episodes.json", episodes)
-        res = ex.evaluate(runner.params, episodes, seed=ecfg.seed)
-        res["checkpoint"] = int(step)
-        atomic_write(run_dir / "eval.json", json.dumps(res, indent=1))
-        print(table({f"{cfg.model} (checkpoint {step})": res}, ex.split.name))
-        return 0
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        cfg = TrainConfig(**json.loads((run_dir / "config.json").read_text()))
+    except (TypeError, ValueError) as e:
+        raise UserError(f"{run_dir / 'config.json'} is not a zson_jax training config: {e}")
+    ex = Experiment(cfg)
+    ckpt = Checkpoints(run_dir / "checkpoints")
+    steps = ckpt.mngr.all_steps()
+    if not steps:
+        raise UserError(f"no checkpoint in {run_dir / 'checkpoints'}")
+    if ecfg.checkpoint >= 0 and ecfg.checkpoint not in steps:
+        raise UserError(f"checkpoint={ecfg.checkpoint} not found; available: {', '.join(map(str, steps))}")
+    runner = jax.jit(ex.init)(jax.random.PRNGKey(cfg.seed), ex.hp, ex.env_params)
+    step, runner, _ = ckpt.restore(runner, {"updates": 0, "episodes": 0, "env_steps": 0},
+                                   ecfg.checkpoint if ecfg.checkpoint >= 0 else None)
+    episodes = ex.episodes(ecfg.episodes_per_room, ecfg.seed)
+    save_episodes(run_dir / "episodes.json", episodes)
+    res = ex.evaluate(runner.params, episodes, seed=ecfg.seed)
+    res["checkpoint"] = int(step)
+    atomic_write(run_dir / "eval.json", json.dumps(res, indent=1))
+    print(table({f"{cfg.model} (checkpoint {step})": res}, ex.split.name))
+    return 0
 
 
 if __name__ == "__main__":

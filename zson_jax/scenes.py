@@ -25,7 +25,7 @@ import numpy as np
 from flax import struct
 
 from zson_jax import geometry as geo
-from zson_jax.errors import UserError, closest
+from zson_jax.errors import UserError, cli, closest
 from zson_jax.ithor import GRID, RawScene, package_path, read_package
 from zson_jax.vocab import (ALL_SCENES, MAX_TARGETS_PER_ROOM, ROOM_TYPES, TARGET_INDEX, TARGETS, TARGETS_BY_ROOM,
                             TRAIN_SCENES, VOCAB, vocab_class)
@@ -62,14 +62,6 @@ class SceneBank:
     target_ok: np.ndarray  # (S, 6) bool: target slot present and success reachable from the start poses
     target_id: np.ndarray  # (S, 6) int32 TARGET_INDEX of each slot, -1 pads
     positions: np.ndarray  # (sum positions, 2) float32 x, z; scene s's are at pose_offset[s] // 16 onwards
-
-    @property
-    def num_scenes(self) -> int:
-        return self.room.shape[0]
-
-    @property
-    def K(self) -> int:
-        return self.det_class.shape[1]
 
 
 # --- positions -----------------------------------------------------------------------------------------
@@ -465,7 +457,8 @@ def visible_objects(raw: RawScene, x, z, rotation, horizon) -> list[dict]:
     return out
 
 
-def main(argv=None) -> int:
+@cli
+def main(argv) -> int:
     ap = argparse.ArgumentParser(prog="python -m zson_jax.scenes", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("summary", help="scene bank statistics")
@@ -480,33 +473,29 @@ def main(argv=None) -> int:
         else:
             p.add_argument("--out", default=None, help="PNG path (default SCENE[_pose].png)")
     args = ap.parse_args(argv)
-    try:
-        if args.cmd == "summary":
-            bank, info = load_bank(use_cache=not args.no_cache, verbose=True)
-            out = summary(bank, info)
-            print(json.dumps(out) if args.json else json.dumps(out, indent=1))
-            return 0
-        scene_index(args.scene)
-        raw = read_package()[args.scene]
-        if args.cmd == "visible":
-            if len(args.pose) != 4:
-                raise UserError("visible needs the pose: SCENE X Z ROTATION HORIZON")
-            objs = visible_objects(raw, *args.pose)
-            if args.json:
-                print(json.dumps(objs))
-            else:
-                for o in objs:
-                    print(f"{o['objectType']:>16} {str(o['vocab_class']):>16} box={o['box']} d={o['distance']}")
-            return 0
-        from zson_jax.plots import show_pose
-        if len(args.pose) not in (0, 4):
-            raise UserError("show takes SCENE or SCENE X Z ROTATION HORIZON")
-        path = show_pose(raw, args.pose or None, args.out)
-        print(f"wrote {path}")
+    if args.cmd == "summary":
+        bank, info = load_bank(use_cache=not args.no_cache, verbose=True)
+        out = summary(bank, info)
+        print(json.dumps(out) if args.json else json.dumps(out, indent=1))
         return 0
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    scene_index(args.scene)
+    raw = read_package()[args.scene]
+    if args.cmd == "visible":
+        if len(args.pose) != 4:
+            raise UserError("visible needs the pose: SCENE X Z ROTATION HORIZON")
+        objs = visible_objects(raw, *args.pose)
+        if args.json:
+            print(json.dumps(objs))
+        else:
+            for o in objs:
+                print(f"{o['objectType']:>16} {str(o['vocab_class']):>16} box={o['box']} d={o['distance']}")
+        return 0
+    from zson_jax.plots import show_pose
+    if len(args.pose) not in (0, 4):
+        raise UserError("show takes SCENE or SCENE X Z ROTATION HORIZON")
+    path = show_pose(raw, args.pose or None, args.out)
+    print(f"wrote {path}")
+    return 0
 
 
 if __name__ == "__main__":

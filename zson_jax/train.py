@@ -26,7 +26,7 @@ from zson_jax import env as E
 from zson_jax import evaluate as EV
 from zson_jax import learning as Lr
 from zson_jax.config import RUN_INDEPENDENT, TrainConfig, parse_overrides, to_dict
-from zson_jax.errors import UserError
+from zson_jax.errors import UserError, cli
 from zson_jax.ithor import package_path
 from zson_jax.scenes import load_bank
 from zson_jax.vocab import parse_split
@@ -244,15 +244,11 @@ def run(cfg: TrainConfig) -> dict:
     return res
 
 
-def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+@cli
+def main(argv) -> int:
     try:
-        cfg = parse_overrides(TrainConfig, argv)
-        res = run(cfg)
+        res = run(parse_overrides(TrainConfig, argv))
         return 130 if res.get("interrupted") else 0
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:  # before the training loop (set-up, compilation): no update to save yet
         print("interrupted before the first update (nothing to checkpoint); rerun with resume=true", file=sys.stderr)
         sys.stderr.flush()

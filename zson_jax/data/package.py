@@ -13,7 +13,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from zson_jax.errors import UserError
+from zson_jax.errors import UserError, cli
 from zson_jax.ithor import load_raw_scene, write_package
 from zson_jax.vocab import ALL_SCENES
 
@@ -41,17 +41,13 @@ def regenerate(raw_dir: Path, out_dir: Path = HERE) -> list[Path]:
     return out
 
 
-def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+@cli
+def main(argv) -> int:
     raw = Path(argv[0]) if argv else DEFAULT_RAW
-    try:
-        if not (raw / "ithor" / "objects").is_dir():
-            raise UserError(f"raw data directory {raw} has no ithor/objects folder")
-        for p in regenerate(raw):
-            print(f"wrote {p} ({p.stat().st_size} bytes)")
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    if not (raw / "ithor" / "objects").is_dir():
+        raise UserError(f"raw data directory {raw} has no ithor/objects folder")
+    for p in regenerate(raw):
+        print(f"wrote {p} ({p.stat().st_size} bytes)")
     return 0
 
 
