@@ -35,6 +35,7 @@ class BenchConfig:
     env_steps_per_call: int = 200
     repeats: int = 3
     matmul_size: int = 2048
+    matmul_dtype: str = "float32"
 
 
 def timed(fn, *args, repeats=3):
@@ -81,7 +82,7 @@ def main(argv) -> int:
 
     _, env_compile, env_dt = timed(env_loop, jax.random.PRNGKey(0), ep, repeats=cfg.repeats)
     static = Lr.StaticConfig(env=ecfg, num_envs=N, rollout_steps=cfg.rollout_steps,
-                             updates_per_call=cfg.updates_per_call)
+                             updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype)
     init, update, chunk, train, _ = Lr.make_train(static)
     hp = Lr.HParams.make()
     runner = jax.jit(init)(jax.random.PRNGKey(0), hp, ep)

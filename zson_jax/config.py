@@ -92,6 +92,12 @@ def validate(cfg):
     for k in positive_int:
         if hasattr(cfg, k) and getattr(cfg, k) <= 0:
             raise UserError(f"{k}={getattr(cfg, k)}: must be positive")
+    if hasattr(cfg, "rollout_steps"):
+        from zson_jax.env import EnvConfig
+
+        if cfg.rollout_steps > EnvConfig.max_steps:
+            raise UserError(f"rollout_steps={cfg.rollout_steps}: must not exceed the training episode limit "
+                            f"of {EnvConfig.max_steps} steps")
     if hasattr(cfg, "lr") and not cfg.lr > 0:
         raise UserError(f"lr={cfg.lr}: must be positive")
     for k in ("gamma", "gae_tau"):

@@ -32,6 +32,7 @@ class StaticConfig:
     num_envs: int = 256
     rollout_steps: int = 20
     self_attention: bool = True
+    matmul_dtype: str = "float32"
     max_grad_norm: float = 100.0
     updates_per_call: int = 10
 
@@ -101,10 +102,12 @@ def a2c_loss(logits, values, actions, adv, returns, value_coef, entropy_coef):
 
 
 def make_train(static: StaticConfig):
-    model = SSNet(self_attention=static.self_attention)
+    model = SSNet(self_attention=static.self_attention, matmul_dtype=static.matmul_dtype)
     tx = optimizer(static.max_grad_norm)
     N, T = static.num_envs, static.rollout_steps
     ecfg = static.env
+    if T > ecfg.max_steps:  # the truncation buffer of the rollout holds one episode end per environment
+        raise ValueError(f"rollout_steps={T} exceeds the episode limit max_steps={ecfg.max_steps}")
 
     def policy(params, carry, obs, first, prev_probs):
         carry, prev_probs = reset_where(first, (carry, prev_probs))
@@ -129,32 +132,38 @@ def make_train(static: StaticConfig):
             Gradients flow through the LSTM carry over the T steps, from the rollout's initial carry."""
 
             def env_step(c, _):
-                r, acc = c
+                r, acc, tb = c
                 key, k_act, k_env = jax.random.split(r.key, 3)
                 carry, logits, value, pp = policy(params, r.carry, r.obs, r.first, r.prev_probs)
                 action = jax.random.categorical(k_act, sg(logits))
                 probs = jax.nn.softmax(sg(logits))
                 env_state, obs, reward, done, info = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0, None))(
                     ecfg, env_params, r.env_state, action, jax.random.split(k_env, N), True)
-                # V of the state an episode was truncated in (its observation before the auto-reset)
-                _, _, v_term = model.apply(sg(params), sg(carry), info["terminal_obs"], probs)
+                # Keep what V of a truncated episode's last state needs (its observation before the auto-reset);
+                # it is evaluated once per rollout below, not at every step for every environment.
+                trunc = info["truncated"]
+                tb = jax.tree.map(lambda new, old: jnp.where(trunc.reshape((-1,) + (1,) * (old.ndim - 1)), new, old),
+                                  (sg(carry), info["terminal_obs"], probs), tb)
                 tr = {"logits": logits, "value": value, "action": action, "reward": reward, "done": done,
-                      "terminated": info["terminated"], "truncated": info["truncated"], "v_term": v_term}
+                      "terminated": info["terminated"], "truncated": trunc}
                 d = done.astype(jnp.float32)
                 acc = {"episodes": acc["episodes"] + d.sum(), "successes": acc["successes"] + info["success"].sum(),
                        "spl": acc["spl"] + (info["spl"] * d).sum(),
                        "length": acc["length"] + (info["length"] * d).sum(), "reward": acc["reward"] + reward.sum()}
                 r = r.replace(env_state=env_state, obs=obs, first=done, carry=carry, prev_probs=probs, key=key)
-                return (r, acc), tr
+                return (r, acc, tb), tr
 
             zero = jnp.zeros((), jnp.float32)
             acc0 = {k: zero for k in ("episodes", "successes", "spl", "length", "reward")}
-            (r, acc), tr = jax.lax.scan(env_step, (runner, acc0), None, length=T)
+            tb0 = (runner.carry, runner.obs, runner.prev_probs)  # placeholders of the right shapes
+            (r, acc, tb), tr = jax.lax.scan(env_step, (runner, acc0, tb0), None, length=T)
             r = r.replace(carry=sg(r.carry))
             _, _, last_value, _ = policy(sg(params), r.carry, r.obs, r.first, r.prev_probs)
+            # One truncation per environment at most: T <= max_steps (checked in make_train).
+            _, _, v_term = model.apply(sg(params), *tb)
             values = tr["value"]
             following = jnp.concatenate([sg(values[1:]), last_value[None]])
-            next_values = jnp.where(tr["truncated"], tr["v_term"], jnp.where(tr["terminated"], 0.0, following))
+            next_values = jnp.where(tr["truncated"], v_term[None], jnp.where(tr["terminated"], 0.0, following))
             adv, returns = sg(gae(tr["reward"], sg(values), next_values, tr["done"], hp.gamma, hp.gae_tau))
             loss, (pg, vl, entropy) = a2c_loss(tr["logits"], values, tr["action"], adv, returns, hp.value_coef,
                                                hp.entropy_coef)
