@@ -38,6 +38,8 @@ def assert_user_error(r, msg):
     (["total_episodes=-5"], "total_episodes=-5: must be positive"),
     (["lr=0"], "lr=0.0: must be positive"),
     (["model=ssnt"], "unknown model 'ssnt'"),
+    (["matmul_dtype=float16"], "matmul_dtype='float16': must be one of float32, bfloat16"),
+    (["rollout_steps=31"], "rollout_steps=31: must not exceed the training episode limit of 30 steps"),
     (["out_dir=/proc/zson"], "is not writable"),
 ])
 def test_train_bad_input(args, msg):
@@ -131,7 +133,7 @@ def test_bench_prints_one_json_line():
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
     for k in ("env_sps", "train_sps", "num_envs", "rollout_steps", "compile_s", "peak_rss_mb", "flops_per_step",
-              "matmul_gflops", "mfu"):
+              "matmul_gflops", "matmul_bf16_gflops", "mfu", "mfu_bf16"):
         assert k in out and out[k] >= 0, k
     assert out["num_envs"] == 8 and out["flops_per_step"] > 1e6  # an LSTM 512 forward alone is ~4 MFLOP
     assert_user_error(run("zson_jax.bench", "num_envs=x"), "expected a value of type int")

@@ -184,3 +184,51 @@ def test_sr_and_spl_metrics_against_hand_computation():
     assert res["seen"]["L>=1"] == {"SR": 75.0, "SPL": round(100 * (1 + 0.5 + 0 + 1) / 4, 2), "episodes": 4}
     assert res["seen"]["L>=5"] == {"SR": 100.0, "SPL": 75.0, "episodes": 2}
     assert res["seen"]["by_room"]["Kitchen"] == {"SR": 100.0, "SPL": 75.0}
+
+
+def test_uniform_index_is_the_exact_multiply_high():
+    rng = np.random.default_rng(0)
+    words = rng.integers(0, 2 ** 32, 5000, dtype=np.uint64)
+    words[:4] = [0, 1, 2 ** 32 - 1, 2 ** 31]
+    for n in (1, 4, 6, 7, 19, 1500, 65535):
+        got = np.asarray(E.uniform_index(jnp.asarray(words.astype(np.uint32)), n))
+        want = (words * n) >> 32  # exact in 64-bit integers
+        np.testing.assert_array_equal(got, want.astype(np.int64))
+        assert got.min() >= 0 and got.max() < n
+
+
+def test_random_words_deterministic_and_uniform():
+    a = np.asarray(E.random_words(jax.random.PRNGKey(0), (4096, 4)))
+    b = np.asarray(E.random_words(jax.random.PRNGKey(0), (4096, 4)))
+    c = np.asarray(E.random_words(jax.random.PRNGKey(1), (4096, 4)))
+    np.testing.assert_array_equal(a, b)
+    assert (a != c).mean() > 0.99
+    assert a.dtype == np.uint32 and len(np.unique(a)) > 0.99 * a.size
+    # Every bit is set about half the time, and the 16 values of each word's top nibble are equally frequent
+    # (chi-square with 15 degrees of freedom, far below its 0.1% point of 37.7 for a sound generator).
+    bits = (a[..., None] >> np.arange(32, dtype=np.uint32)) & 1
+    assert np.abs(bits.mean((0, 1)) - 0.5).max() < 0.02
+    counts = np.bincount((a >> 28).ravel(), minlength=16)
+    expected = a.size / 16
+    assert ((counts - expected) ** 2 / expected).sum() < 37.7
+
+
+def test_reset_draws_only_usable_episodes_uniformly(bank):
+    """Training resets on the real bank: a training scene of the room, a usable seen target, a valid start."""
+    b, _ = bank
+    split = parse_split("14_8")
+    p = E.make_params(b, split)
+    cfg = E.EnvConfig(num_rows=len(split.rows))
+    n = 20000
+    states, _ = jax.jit(jax.vmap(lambda w: E.reset_from_words(cfg, p, w)))(E.reset_words(jax.random.PRNGKey(3), n))
+    scene, slot = np.asarray(states.scene), np.asarray(states.slot)
+    assert np.asarray(p.slot_ok)[scene, slot].all()
+    assert np.asarray(b.is_train)[scene].all()
+    rooms = np.asarray(b.room)[scene]
+    assert np.abs(np.bincount(rooms, minlength=4) / n - 0.25).max() < 0.015
+    pos = (np.asarray(states.pose) - np.asarray(b.pose_offset)[scene]) // (E.NUM_ROT * E.NUM_HOR)
+    assert (pos >= 0).all() and (pos < np.asarray(b.num_positions)[scene]).all()
+    # Within one scene, the usable target slots are drawn equally often.
+    s0 = np.bincount(scene).argmax()
+    counts = np.bincount(slot[scene == s0], minlength=6)[np.asarray(p.slot_ok)[s0]]
+    assert counts.min() > 0.8 * counts.mean()

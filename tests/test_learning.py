@@ -8,7 +8,7 @@ import pytest
 
 from zson_jax import env as E
 from zson_jax import learning as Lr
-from zson_jax.models import SSNet
+from zson_jax.models import SSNet, attend, bf16_matmul
 from zson_jax.vocab import parse_split
 
 
@@ -153,3 +153,49 @@ def test_a2c_loss_against_numpy():
                                         jnp.asarray(ret), 0.5, 0.0)[0])(jnp.asarray(logits))
     onehot = np.eye(6)[actions]
     np.testing.assert_allclose(g, -(onehot - p) * adv[..., None] / (T * N), rtol=1e-4, atol=1e-7)
+
+
+def test_attention_backward_matches_autodiff():
+    """The hand-written backward of `attend` (weights recomputed) against autodiff of the plain formula."""
+    def plain(q, k, v):
+        return jnp.einsum("bnm,bmd->bnd", jax.nn.softmax(jnp.einsum("bnd,bmd->bnm", q, k), -1), v)
+
+    q, k, v, w = (jax.random.normal(jax.random.PRNGKey(i), (3, 7, 5)) for i in range(4))
+    np.testing.assert_array_equal(attend(q, k, v), plain(q, k, v))  # the forward is the same computation
+    loss = lambda f: lambda q, k, v: (f(q, k, v) * w).sum()  # noqa: E731
+    got = jax.grad(loss(attend), argnums=(0, 1, 2))(q, k, v)
+    want = jax.grad(loss(plain), argnums=(0, 1, 2))(q, k, v)
+    for g, r in zip(got, want):
+        np.testing.assert_allclose(g, r, rtol=1e-4, atol=1e-5)
+
+
+def test_bf16_matmul_value_and_gradients():
+    """bfloat16 operands, float32 sums: value and both gradients within bfloat16 rounding of float32."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (16, 40))
+    w = jax.random.normal(jax.random.PRNGKey(1), (40, 24))
+    g = jax.random.normal(jax.random.PRNGKey(2), (16, 24))
+    y = bf16_matmul(x, w)
+    assert y.dtype == jnp.float32
+    xb, wb = (np.asarray(a.astype(jnp.bfloat16)).astype(np.float64) for a in (x, w))
+    np.testing.assert_allclose(y, xb @ wb, rtol=1e-5, atol=1e-4)  # exact products of the rounded operands
+    dx, dw = jax.grad(lambda x, w: (bf16_matmul(x, w) * g).sum(), argnums=(0, 1))(x, w)
+    scale = lambda a: float(np.abs(a).max())  # noqa: E731
+    ref_dx, ref_dw = np.asarray(g) @ np.asarray(w).T, np.asarray(x).T @ np.asarray(g)
+    assert float(np.abs(dx - ref_dx).max()) < 2e-2 * scale(ref_dx)
+    assert float(np.abs(dw - ref_dw).max()) < 2e-2 * scale(ref_dw)
+    assert not np.array_equal(np.asarray(dw), ref_dw.astype(np.float32))  # bf16 rounding did take place
+
+
+def test_bf16_training_update_close_to_float32(small):
+    static, ep = small
+    import dataclasses
+
+    out = {}
+    for dt in ("float32", "bfloat16"):
+        init, update, *_ = Lr.make_train(dataclasses.replace(static, matmul_dtype=dt))
+        r = init(jax.random.PRNGKey(0), Lr.HParams.make(), ep)
+        _, m = jax.jit(update)(r, Lr.HParams.make(), ep)
+        out[dt] = m
+    # Same episodes (actions are sampled from nearly equal logits with the same key), close loss.
+    assert float(out["float32"]["episodes"]) == float(out["bfloat16"]["episodes"])
+    assert float(out["bfloat16"]["loss"]) == pytest.approx(float(out["float32"]["loss"]), rel=0.05, abs=1e-3)

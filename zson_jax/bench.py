@@ -2,7 +2,9 @@
 
 env_sps: random actions through `env.step` (observations built, auto-reset) over num_envs environments.
 train_sps: the full A2C update loop with the paper-size SSNet (rollout, loss, gradient, optimizer).
-flops_per_step: counted from the layer sizes (models.forward_flops), 4 forward-equivalents per step.
+flops_per_step: counted from the layer sizes (models.forward_flops), 3 + 2 / rollout_steps forwards per step.
+mfu: against the float32 matrix product measured in the same run (the issue's definition); mfu_bf16 against
+the bfloat16 one (float32 accumulation), the roof of the AMX units that matmul_dtype=bfloat16 uses.
 Compilation and a warm-up call are timed apart from the rates.
 """
 
@@ -19,7 +21,7 @@ import jax.numpy as jnp
 
 from zson_jax import env as E
 from zson_jax import learning as Lr
-from zson_jax.config import parse_overrides
+from zson_jax.config import TrainConfig, parse_overrides
 from zson_jax.errors import cli
 from zson_jax.models import forward_flops
 from zson_jax.scenes import NUM_ACTIONS, load_bank
@@ -35,7 +37,7 @@ class BenchConfig:
     env_steps_per_call: int = 200
     repeats: int = 3
     matmul_size: int = 2048
-    matmul_dtype: str = "float32"
+    matmul_dtype: str = TrainConfig.matmul_dtype  # as training uses by default
 
 
 def timed(fn, *args, repeats=3):
@@ -51,9 +53,10 @@ def timed(fn, *args, repeats=3):
     return compiled, compile_s, best
 
 
-def matmul_gflops(n: int, repeats: int) -> float:
-    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
-    _, _, dt = timed(lambda x: x @ x, a, repeats=repeats)
+def matmul_gflops(n: int, repeats: int, dtype=jnp.float32) -> float:
+    """An n^3 matrix product; for bfloat16 with float32 accumulation and result, the form the model uses."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32).astype(dtype)
+    _, _, dt = timed(lambda x: jnp.dot(x, x, preferred_element_type=jnp.float32), a, repeats=repeats)
     return 2 * n ** 3 / dt / 1e9
 
 
@@ -67,18 +70,21 @@ def main(argv) -> int:
     N = cfg.num_envs
 
     def env_loop(key, ep):
-        state, _ = jax.vmap(E.reset, in_axes=(None, None, 0))(ecfg, ep, jax.random.split(key, N))
+        state, obs = jax.vmap(E.reset, in_axes=(None, None, 0))(ecfg, ep, jax.random.split(key, N))
 
         def body(c, _):
-            state, key, acc = c
+            # The observation is carried, so that every step writes it whole (as a rollout does), and read
+            # once at the end; random actions cost one PRNG word each.
+            state, obs, key, acc = c
             key, ka, ks = jax.random.split(key, 3)
-            action = jax.random.randint(ka, (N,), 0, NUM_ACTIONS)
+            action = E.uniform_index(E.random_words(ka, (N,)), NUM_ACTIONS)
             state, obs, reward, done, info = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0))(
-                ecfg, ep, state, action, jax.random.split(ks, N))
-            return (state, key, acc + obs[:, :, 0].sum() + reward.sum()), None
+                ecfg, ep, state, action, E.reset_words(ks, N))
+            return (state, obs, key, acc + reward.sum()), None
 
-        (_, _, acc), _ = jax.lax.scan(body, (state, key, jnp.zeros(())), None, length=cfg.env_steps_per_call)
-        return acc
+        (_, obs, _, acc), _ = jax.lax.scan(body, (state, obs, key, jnp.zeros(())), None,
+                                           length=cfg.env_steps_per_call)
+        return acc + obs.sum()
 
     _, env_compile, env_dt = timed(env_loop, jax.random.PRNGKey(0), ep, repeats=cfg.repeats)
     static = Lr.StaticConfig(env=ecfg, num_envs=N, rollout_steps=cfg.rollout_steps,
@@ -88,18 +94,23 @@ def main(argv) -> int:
     runner = jax.jit(init)(jax.random.PRNGKey(0), hp, ep)
     compiled, train_compile, train_dt = timed(chunk, runner, hp, ep, repeats=cfg.repeats)
     steps = N * cfg.rollout_steps * cfg.updates_per_call
-    # Counted, not from XLA's cost analysis (which counts a scan body once, not once per iteration):
-    # per env step the rollout's forward, the forward for V of a truncated state, and the backward (2x).
-    flops_per_step = 4 * forward_flops(len(split.rows))
+    # Counted, not from XLA's cost analysis (which counts a scan body once, not once per iteration): per env
+    # step the rollout's forward and its backward (2x), and per rollout two forwards more for every env
+    # (V of the last state, V of the state a truncated episode ended in).
+    flops_per_step = (3 + 2 / cfg.rollout_steps) * forward_flops(len(split.rows))
     gf = matmul_gflops(cfg.matmul_size, cfg.repeats)
+    gf16 = matmul_gflops(cfg.matmul_size, cfg.repeats, jnp.bfloat16)
     train_sps = steps / train_dt
     out = {"device": jax.devices()[0].device_kind, "num_envs": N, "rollout_steps": cfg.rollout_steps,
+           "matmul_dtype": cfg.matmul_dtype,
            "env_sps": round(N * cfg.env_steps_per_call / env_dt), "train_sps": round(train_sps),
            "compile_s": round(env_compile + train_compile, 2), "env_compile_s": round(env_compile, 2),
            "train_compile_s": round(train_compile, 2),
            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
            "flops_per_step": round(flops_per_step), "matmul_gflops": round(gf, 1),
-           "mfu": round(train_sps * flops_per_step / (gf * 1e9), 4)}
+           "matmul_bf16_gflops": round(gf16, 1),
+           "mfu": round(train_sps * flops_per_step / (gf * 1e9), 4),
+           "mfu_bf16": round(train_sps * flops_per_step / (gf16 * 1e9), 4)}
     print(json.dumps(out))
     return 0
 

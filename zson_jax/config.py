@@ -18,6 +18,7 @@ class TrainConfig:
     split: str = "14_8"  # 18_4, 14_8, normal, or a comma list of unseen target classes
     model: str = "ssnet"
     self_attention: bool = True
+    matmul_dtype: str = "bfloat16"  # of the LSTM's product (95% of the FLOPs): bfloat16 with float32 sums, or float32
     partial_reward: bool = True
     partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
     seed: int = 0
@@ -114,6 +115,12 @@ def validate(cfg):
     for k in ("entropy_coef", "value_coef", "partial_reward_scale", "max_grad_norm", "eval_every"):
         if hasattr(cfg, k) and getattr(cfg, k) < 0:
             raise UserError(f"{k}={getattr(cfg, k)}: must not be negative")
+    if hasattr(cfg, "matmul_dtype"):
+        from zson_jax.models import MATMUL_DTYPES
+
+        if cfg.matmul_dtype not in MATMUL_DTYPES:
+            raise UserError(f"matmul_dtype={cfg.matmul_dtype!r}: must be one of {', '.join(MATMUL_DTYPES)}"
+                            + closest(cfg.matmul_dtype, MATMUL_DTYPES))
     if hasattr(cfg, "model") and cfg.model not in MODELS:
         raise UserError(f"unknown model {cfg.model!r}: models are {', '.join(MODELS)}" + closest(cfg.model, MODELS))
     if hasattr(cfg, "split"):

@@ -42,8 +42,11 @@ class EnvConfig:
 class EnvParams:
     bank: SceneBank
     cos: jax.Array  # (num_rows, 22) cosine similarity of each kept vocabulary row to each target
+    cos_t: jax.Array  # (22, num_rows) the same, one contiguous row per target
     row_of_vocab: jax.Array  # (102,) row of each vocabulary class, -1 if removed; entry 101 (= index -1) pads
-    row_slot: jax.Array  # (N, num_rows) int8: detection slot k of each kept row at each pose, -1 if not visible
+    row_slot: jax.Array  # (N, num_rows) int8: detection slot k of each kept row at each pose, K if not visible
+    slot_feat: jax.Array  # (N, K + 1, 4) [1, xc, yc, area] of each detection slot; slot K is all zeros
+    cs_max: jax.Array  # (N, 22) largest cosine similarity to each target among the kept rows visible at a pose
     room_scenes: jax.Array  # (4, 20) training scenes of each room type usable for training, padded
     room_num_scenes: jax.Array  # (4,)
     slot_ok: jax.Array  # (S, 6) bool: slot is a seen target whose success is reachable
@@ -76,33 +79,40 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
         idx = np.flatnonzero(usable & (np.asarray(bank.room) == r))
         room_scenes[r, :len(idx)] = idx
         counts[r] = len(idx)
-    # Invert the per-pose detection lists once so that building an observation is a gather per row
-    # (a one-hot matmul or a scatter is several times slower on the CPU).
+    # Invert the per-pose detection lists once so that building an observation is one gather of a 4-float
+    # row per input row (a one-hot matmul or a scatter is several times slower on the CPU).
     det_class = np.asarray(bank.det_class)
+    P, K = det_class.shape
     pose, slot = np.nonzero(det_class >= 0)
     rows = row_of_vocab[det_class[pose, slot]]
     keep = rows >= 0
-    row_slot = -np.ones((det_class.shape[0], len(split.rows)), np.int8)
+    row_slot = np.full((P, len(split.rows)), K, np.int8)
     row_slot[pose[keep], rows[keep]] = slot[keep]
-    return EnvParams(bank=jax.tree.map(jnp.asarray, bank), cos=jnp.asarray(cos),
-                     row_of_vocab=jnp.asarray(row_of_vocab), row_slot=jnp.asarray(row_slot), room_scenes=jnp.asarray(room_scenes[:, :counts.max()]),
-                     room_num_scenes=jnp.asarray(counts), slot_ok=jnp.asarray(slot_ok),
+    slot_feat = np.zeros((P, K + 1, 4), np.float32)
+    slot_feat[:, :K, 0] = det_class >= 0
+    slot_feat[:, :K, 1:] = np.asarray(bank.det_feat)
+    # The partial reward's CS_max of a pose's view, per target (Algorithm 1): a lookup instead of K gathers.
+    row_at = row_of_vocab[det_class]  # (P, K), -1 where removed or padded
+    cs_max = np.zeros((P, cos.shape[1]), np.float32)
+    for t in range(cos.shape[1]):
+        cs_max[:, t] = np.where(row_at >= 0, cos[np.maximum(row_at, 0), t], 0.0).max(1)
+    dev = lambda x: jnp.asarray(x)  # noqa: E731
+    return EnvParams(bank=jax.tree.map(jnp.asarray, bank), cos=dev(cos), cos_t=dev(np.ascontiguousarray(cos.T)),
+                     row_of_vocab=dev(row_of_vocab), row_slot=dev(row_slot), slot_feat=dev(slot_feat),
+                     cs_max=dev(cs_max), room_scenes=dev(room_scenes[:, :counts.max()]),
+                     room_num_scenes=dev(counts), slot_ok=dev(slot_ok),
                      partial_reward_scale=jnp.asarray(partial_reward_scale, jnp.float32))
 
 
 def observe(params: EnvParams, pose, target):
     """(num_rows, 5) [v, xc, yc, area, CS] for one pose; rows of invisible classes are [0, 0, 0, 0, CS]."""
-    slot = params.row_slot[pose].astype(jnp.int32)  # (n,), -1: not visible
-    seen = slot >= 0
-    feat = jnp.where(seen[:, None], params.bank.det_feat[pose][jnp.maximum(slot, 0)], 0.0)  # (n, 3)
-    return jnp.concatenate([seen[:, None].astype(jnp.float32), feat, params.cos[:, target][:, None]], -1)
+    det = params.slot_feat[pose][params.row_slot[pose].astype(jnp.int32)]  # (n, 4)
+    return jnp.concatenate([det, params.cos_t[target][:, None]], -1)
 
 
 def visible_cs_max(params: EnvParams, pose, target):
     """The largest cosine similarity to the target among the visible vocabulary rows (0 if none)."""
-    rows = params.row_of_vocab[params.bank.det_class[pose]]
-    cs = params.cos[jnp.maximum(rows, 0), target]
-    return jnp.max(jnp.where(rows >= 0, cs, 0.0))
+    return params.cs_max[pose, target]
 
 
 def target_visible(params: EnvParams, pose, target):
@@ -116,14 +126,55 @@ def start_state(params: EnvParams, scene, slot, pos, rot, max_steps):
                     cs_max=jnp.zeros((), jnp.float32), L=params.bank.L[pose, slot])
 
 
+def uniform_index(word, n):
+    """floor(word * n / 2^32) for uint32 words and n < 2^16, exactly (a 32 x 16-bit multiply-high in uint32
+    arithmetic): a uniform index in [0, n) with a bias below n / 2^32."""
+    n = jnp.asarray(n).astype(jnp.uint32)
+    hi, lo = word >> 16, word & 0xFFFF
+    return ((hi * n + ((lo * n) >> 16)) >> 16).astype(jnp.int32)
+
+
+RESET_WORDS = 4  # random uint32 words that draw one episode
+
+
+def _mix32(x):
+    """A 32-bit integer finaliser with full avalanche (the "lowbias32" constants of C. Wellons' hash survey)."""
+    x = (x ^ (x >> 16)) * jnp.uint32(0x7FEB352D)
+    x = (x ^ (x >> 15)) * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def random_words(key, shape):
+    """uint32 random words of `shape`: one 64-bit seed from `key` (threefry), then a counter-based hash of it
+    (two rounds of `_mix32` over each word's index) in a single fused elementwise pass. Drawing every step's
+    auto-reset words with threefry itself took 40% of an environment step on the CPU (its rounds run as a
+    loop of small kernels). Like threefry, this is pure integer arithmetic: the same key gives the same words
+    on every backend."""
+    seed = jax.random.bits(key, (2,), jnp.uint32)
+    counter = jnp.arange(np.prod(shape, dtype=int), dtype=jnp.uint32).reshape(shape)
+    return _mix32(_mix32(counter + seed[0]) ^ seed[1])
+
+
+def reset_words(key, num_envs: int):
+    """The randomness of `num_envs` episode draws, (num_envs, RESET_WORDS) uint32 (see `random_words`)."""
+    return random_words(key, (num_envs, RESET_WORDS))
+
+
 def reset(cfg: EnvConfig, params: EnvParams, key):
     """Draw a training episode (see the module docstring)."""
-    k_room, k_scene, k_slot, k_pos, k_rot = jax.random.split(key, 5)
-    room = jax.random.randint(k_room, (), 0, len(ROOM_TYPES))
-    scene = params.room_scenes[room, jax.random.randint(k_scene, (), 0, params.room_num_scenes[room])]
-    slot = jax.random.categorical(k_slot, jnp.where(params.slot_ok[scene], 0.0, -jnp.inf))
-    pos = jax.random.randint(k_pos, (), 0, params.bank.num_positions[scene])
-    rot = jax.random.randint(k_rot, (), 0, NUM_ROT)
+    return reset_from_words(cfg, params, jax.random.bits(key, (RESET_WORDS,), jnp.uint32))
+
+
+def reset_from_words(cfg: EnvConfig, params: EnvParams, w):
+    """`reset` from RESET_WORDS random words: no key splits, as this runs for every environment at every step
+    (auto-reset by select). Each choice is uniform (`uniform_index`)."""
+    room = uniform_index(w[0], len(ROOM_TYPES))
+    rot = (w[0] % NUM_ROT).astype(jnp.int32)  # the low bits; the room took the high ones
+    scene = params.room_scenes[room, uniform_index(w[1], params.room_num_scenes[room])]
+    ok = params.slot_ok[scene]
+    nth = uniform_index(w[2], ok.sum())  # the nth usable target slot
+    slot = jnp.argmax(ok & (jnp.cumsum(ok) == nth + 1))
+    pos = uniform_index(w[3], params.bank.num_positions[scene])
     state = start_state(params, scene, slot, pos, rot, cfg.max_steps)
     return state, observe(params, state.pose, state.target)
 
@@ -143,12 +194,14 @@ def transition(cfg: EnvConfig, params: EnvParams, state: EnvState, action):
     return new, reward.astype(jnp.float32), is_done, truncated, success
 
 
-def step(cfg: EnvConfig, params: EnvParams, state: EnvState, action, key, terminal_obs: bool = False):
-    """Step with same-step auto-reset by select. Returns (state, obs, reward, done, info); info holds the
-    finished episode's statistics (valid where done) and, with terminal_obs, the pre-reset observation."""
+def step(cfg: EnvConfig, params: EnvParams, state: EnvState, action, words, terminal_obs: bool = False):
+    """Step with same-step auto-reset by select. `words`: (RESET_WORDS,) uint32 that draw the next episode if
+    this step ends one (`reset_words` makes them for a batch). Returns (state, obs, reward, done, info); info
+    holds the finished episode's statistics (valid where done) and, with terminal_obs, the pre-reset
+    observation."""
     new, reward, terminated, truncated, success = transition(cfg, params, state, action)
     done = terminated | truncated
-    fresh, _ = reset(cfg, params, key)
+    fresh, _ = reset_from_words(cfg, params, words)
     state_out = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, new)
     obs = observe(params, state_out.pose, state_out.target)
     info = {"terminated": terminated, "truncated": truncated, "success": success, "length": new.t,

@@ -59,9 +59,10 @@ def make_episodes(bank: SceneBank, split: Split, episodes_per_room: int = 250, s
     return ep
 
 
-def make_evaluator(self_attention: bool, env_cfg: E.EnvConfig, random_policy: bool = False):
+def make_evaluator(self_attention: bool, env_cfg: E.EnvConfig, random_policy: bool = False,
+                   matmul_dtype: str = "float32"):
     """A jitted function (params, env_params, episodes, key) -> per-episode success and length."""
-    model = SSNet(self_attention=self_attention)
+    model = SSNet(self_attention=self_attention, matmul_dtype=matmul_dtype)
     T = max(MAX_STEPS.values())
 
     def run(params, env_params, episodes, key):
@@ -137,8 +138,9 @@ def table(rows: dict, split_name: str) -> str:
     return "\n".join(lines)
 
 
-def evaluate(params, self_attention, env_cfg, env_params, episodes, seed=0, random_policy=False):
-    fn = make_evaluator(self_attention, env_cfg, random_policy)
+def evaluate(params, self_attention, env_cfg, env_params, episodes, seed=0, random_policy=False,
+             matmul_dtype="float32"):
+    fn = make_evaluator(self_attention, env_cfg, random_policy, matmul_dtype)
     ep = {k: jnp.asarray(v) for k, v in episodes.items()}
     success, length = fn(params, env_params, ep, jax.random.key(seed))
     return np.asarray(success), np.asarray(length)
@@ -166,7 +168,9 @@ def main(argv) -> int:
     if not ecfg.run_dir or not (run_dir / "config.json").exists():
         raise UserError(f"run_dir={ecfg.run_dir!r} is not a run directory (no config.json)")
     try:
-        cfg = TrainConfig(**json.loads((run_dir / "config.json").read_text()))
+        saved = json.loads((run_dir / "config.json").read_text())
+        saved.setdefault("matmul_dtype", "float32")  # runs made before the option trained in float32
+        cfg = TrainConfig(**saved)
     except (TypeError, ValueError) as e:
         raise UserError(f"{run_dir / 'config.json'} is not a zson_jax training config: {e}")
     ex = Experiment(cfg)

@@ -138,7 +138,7 @@ def make_train(static: StaticConfig):
                 action = jax.random.categorical(k_act, sg(logits))
                 probs = jax.nn.softmax(sg(logits))
                 env_state, obs, reward, done, info = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0, None))(
-                    ecfg, env_params, r.env_state, action, jax.random.split(k_env, N), True)
+                    ecfg, env_params, r.env_state, action, E.reset_words(k_env, N), True)
                 # Keep what V of a truncated episode's last state needs (its observation before the auto-reset);
                 # it is evaluated once per rollout below, not at every step for every environment.
                 trunc = info["truncated"]

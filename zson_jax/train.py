@@ -43,7 +43,7 @@ class Experiment:
         self.env_params = E.make_params(self.bank, self.split, cfg.partial_reward_scale, cfg.glove or None)
         self.static = Lr.StaticConfig(env=self.env_cfg, num_envs=cfg.num_envs, rollout_steps=cfg.rollout_steps,
                                       self_attention=cfg.self_attention, max_grad_norm=cfg.max_grad_norm,
-                                      updates_per_call=cfg.updates_per_call)
+                                      updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype)
         self.hp = Lr.HParams.make(cfg.lr, cfg.entropy_coef, cfg.value_coef, cfg.gamma, cfg.gae_tau,
                                   cfg.partial_reward_scale)
         self.init, self.update, self.chunk, self.train, self.model = Lr.make_train(self.static)
@@ -54,7 +54,7 @@ class Experiment:
 
     def evaluate(self, params, episodes, seed=0, random_policy=False):
         s, n = EV.evaluate(params, self.cfg.self_attention, self.env_cfg, self.env_params, episodes, seed,
-                           random_policy)
+                           random_policy, self.cfg.matmul_dtype)
         res = EV.metrics(episodes, s, n, self.split)
         res["model"] = "random" if random_policy else self.cfg.model
         return res
@@ -123,6 +123,7 @@ def prepare_out_dir(cfg: TrainConfig) -> Path:
             old = json.loads(conf.read_text())
         except json.JSONDecodeError:
             raise UserError(f"{conf} is not valid JSON: cannot resume from it")
+        old.setdefault("matmul_dtype", "float32")  # runs made before the option trained in float32
         new = to_dict(cfg)
         diff = sorted(k for k in new if k not in RUN_INDEPENDENT and old.get(k) != new[k])
         if diff:

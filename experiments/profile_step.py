@@ -1,0 +1,86 @@
+"""Where the time of a training update (or of the environment loop) goes: `python experiments/profile_step.py
+[train|env] [num_envs=256] [matmul_dtype=bfloat16] [top=25]` traces one compiled call with jax.profiler and
+prints the XLA operations that took longest, summed over the call, with the model or env code they come
+from (the op_name of the optimized HLO). Figures quoted in docs/performance.md."""
+
+from __future__ import annotations
+
+import collections
+import gzip
+import json
+import re
+import sys
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from zson_jax import env as E
+from zson_jax import learning as Lr
+from zson_jax.scenes import NUM_ACTIONS, load_bank
+from zson_jax.vocab import parse_split
+
+
+def compiled_call(what: str, num_envs: int, matmul_dtype: str):
+    split = parse_split("14_8")
+    bank, _ = load_bank()
+    ep = E.make_params(bank, split)
+    ecfg = E.EnvConfig(num_rows=len(split.rows))
+    if what == "train":
+        static = Lr.StaticConfig(env=ecfg, num_envs=num_envs, rollout_steps=20, updates_per_call=5,
+                                 matmul_dtype=matmul_dtype)
+        init, _, chunk, _, _ = Lr.make_train(static)
+        hp = Lr.HParams.make()
+        args = (jax.jit(init)(jax.random.PRNGKey(0), hp, ep), hp, ep)
+        return jax.jit(chunk).lower(*args).compile(), args, num_envs * 20 * 5
+
+    def env_loop(key, ep):  # as zson_jax.bench measures env_sps
+        state, obs = jax.vmap(E.reset, in_axes=(None, None, 0))(ecfg, ep, jax.random.split(key, num_envs))
+
+        def body(c, _):
+            state, obs, key, acc = c
+            key, ka, ks = jax.random.split(key, 3)
+            action = E.uniform_index(E.random_words(ka, (num_envs,)), NUM_ACTIONS)
+            state, obs, reward, _, _ = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0))(
+                ecfg, ep, state, action, E.reset_words(ks, num_envs))
+            return (state, obs, key, acc + reward.sum()), None
+
+        (_, obs, _, acc), _ = jax.lax.scan(body, (state, obs, key, jnp.zeros(())), None, length=200)
+        return acc + obs.sum()
+
+    args = (jax.random.PRNGKey(0), ep)
+    return jax.jit(env_loop).lower(*args).compile(), args, num_envs * 200
+
+
+def main(argv):
+    what = argv[0] if argv and "=" not in argv[0] else "train"
+    kv = dict(a.split("=", 1) for a in argv if "=" in a)
+    n, dtype, top = int(kv.get("num_envs", 256)), kv.get("matmul_dtype", "bfloat16"), int(kv.get("top", 25))
+    compiled, args, steps = compiled_call(what, n, dtype)
+    jax.block_until_ready(compiled(*args))  # warm-up
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d, create_perfetto_trace=True):
+            jax.block_until_ready(compiled(*args))
+        trace = json.load(gzip.open(next(Path(d).rglob("*.trace.json.gz"))))
+    ops = collections.Counter()
+    for e in trace["traceEvents"]:
+        if e.get("ph") == "X" and not e["name"].startswith(("$", "ThunkExecutor", "SlinkyThreadPool")):
+            ops[e["name"]] += e.get("dur", 0)
+    hlo = {}
+    for line in compiled.as_text().splitlines():
+        m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = (\S+)", line)
+        if m:
+            src = re.search(r'op_name="([^"]*)"', line)
+            hlo.setdefault(m.group(1), (m.group(2), src.group(1) if src else ""))
+    total = sum(ops.values())
+    print(f"{what}: num_envs={n} matmul_dtype={dtype}: {total / 1e3:.0f} ms of XLA operations for {steps} env "
+          f"steps (under the profiler)")
+    for name, us in ops.most_common(top):
+        shape, src = hlo.get(name, ("", ""))
+        src = re.sub(r"jit\(\w+\)/|while/body/|closed_call/|jvp\(\)/|vmap\(\)/", "", src)
+        print(f"{100 * us / total:5.1f}%  {us / 1e3:8.1f} ms  {name[:30]:30s} {shape[:32]:32s} {src[-60:]}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
