@@ -62,7 +62,8 @@ def main(argv):
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d, create_perfetto_trace=True):
             jax.block_until_ready(compiled(*args))
-        trace = json.load(gzip.open(next(Path(d).rglob("*.trace.json.gz"))))
+        with gzip.open(next(Path(d).rglob("*.trace.json.gz"))) as f:
+            trace = json.load(f)
     ops = collections.Counter()
     for e in trace["traceEvents"]:
         if e.get("ph") == "X" and not e["name"].startswith(("$", "ThunkExecutor", "SlinkyThreadPool")):

@@ -32,8 +32,9 @@ def main(argv):
         timing = [json.loads(ln) for ln in (d / "timing.jsonl").read_text().splitlines()]
         secs = sum(t["seconds"] for t in timing)
         last = metrics[-1]
+        cfg.setdefault("matmul_dtype", "float32")  # runs made before the option trained in float32
         overrides = " ".join(f"{k}={cfg[k]}" for k in ("split", "num_envs", "lr", "total_episodes", "eval_every",
-                                                         "eval_episodes_per_room", "seed"))
+                                                         "eval_episodes_per_room", "seed", "matmul_dtype"))
         lines += [f"## {d.name}", "", f"`python -m zson_jax.train {overrides} out_dir=runs/{d.name}`", "",
                   f"{last['episodes']} training episodes, {last['env_steps']} env steps in {secs / 60:.1f} min of "
                   f"update time ({last['env_steps'] / secs:,.0f} env steps/s, 2-core CPU); final running "
