@@ -14,11 +14,11 @@ import tempfile
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 
 from zson_jax import env as E
 from zson_jax import learning as Lr
-from zson_jax.scenes import NUM_ACTIONS, load_bank
+from zson_jax.bench import make_env_loop
+from zson_jax.scenes import load_bank
 from zson_jax.vocab import parse_split
 
 
@@ -35,20 +35,7 @@ def compiled_call(what: str, num_envs: int, matmul_dtype: str):
         args = (jax.jit(init)(jax.random.PRNGKey(0), hp, ep), hp, ep)
         return jax.jit(chunk).lower(*args).compile(), args, num_envs * 20 * 5
 
-    def env_loop(key, ep):  # as zson_jax.bench measures env_sps
-        state, obs = jax.vmap(E.reset, in_axes=(None, None, 0))(ecfg, ep, jax.random.split(key, num_envs))
-
-        def body(c, _):
-            state, obs, key, acc = c
-            key, ka, ks = jax.random.split(key, 3)
-            action = E.uniform_index(E.random_words(ka, (num_envs,)), NUM_ACTIONS)
-            state, obs, reward, _, _ = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0))(
-                ecfg, ep, state, action, E.reset_words(ks, num_envs))
-            return (state, obs, key, acc + reward.sum()), None
-
-        (_, obs, _, acc), _ = jax.lax.scan(body, (state, obs, key, jnp.zeros(())), None, length=200)
-        return acc + obs.sum()
-
+    env_loop = make_env_loop(ecfg, num_envs, 200)  # what zson_jax.bench measures as env_sps
     args = (jax.random.PRNGKey(0), ep)
     return jax.jit(env_loop).lower(*args).compile(), args, num_envs * 200
 

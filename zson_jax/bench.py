@@ -60,6 +60,28 @@ def matmul_gflops(n: int, repeats: int, dtype=jnp.float32) -> float:
     return 2 * n ** 3 / dt / 1e9
 
 
+def make_env_loop(ecfg: E.EnvConfig, num_envs: int, num_steps: int):
+    """(key, env_params) -> a scalar: `num_steps` steps of random actions over `num_envs` environments, what
+    env_sps measures. The observation is carried, so that every step writes it whole (as a rollout does),
+    and read once at the end; random actions cost one PRNG word each."""
+
+    def env_loop(key, ep):
+        state, obs = jax.vmap(E.reset, in_axes=(None, None, 0))(ecfg, ep, jax.random.split(key, num_envs))
+
+        def body(c, _):
+            state, obs, key, acc = c
+            key, ka, ks = jax.random.split(key, 3)
+            action = E.uniform_index(E.random_words(ka, (num_envs,)), NUM_ACTIONS)
+            state, obs, reward, _, _ = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0))(
+                ecfg, ep, state, action, E.reset_words(ks, num_envs))
+            return (state, obs, key, acc + reward.sum()), None
+
+        (_, obs, _, acc), _ = jax.lax.scan(body, (state, obs, key, jnp.zeros(())), None, length=num_steps)
+        return acc + obs.sum()
+
+    return env_loop
+
+
 @cli
 def main(argv) -> int:
     cfg = parse_overrides(BenchConfig, argv)
@@ -69,23 +91,7 @@ def main(argv) -> int:
     ecfg = E.EnvConfig(num_rows=len(split.rows))
     N = cfg.num_envs
 
-    def env_loop(key, ep):
-        state, obs = jax.vmap(E.reset, in_axes=(None, None, 0))(ecfg, ep, jax.random.split(key, N))
-
-        def body(c, _):
-            # The observation is carried, so that every step writes it whole (as a rollout does), and read
-            # once at the end; random actions cost one PRNG word each.
-            state, obs, key, acc = c
-            key, ka, ks = jax.random.split(key, 3)
-            action = E.uniform_index(E.random_words(ka, (N,)), NUM_ACTIONS)
-            state, obs, reward, done, info = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0))(
-                ecfg, ep, state, action, E.reset_words(ks, N))
-            return (state, obs, key, acc + reward.sum()), None
-
-        (_, obs, _, acc), _ = jax.lax.scan(body, (state, obs, key, jnp.zeros(())), None,
-                                           length=cfg.env_steps_per_call)
-        return acc + obs.sum()
-
+    env_loop = make_env_loop(ecfg, N, cfg.env_steps_per_call)
     _, env_compile, env_dt = timed(env_loop, jax.random.PRNGKey(0), ep, repeats=cfg.repeats)
     static = Lr.StaticConfig(env=ecfg, num_envs=N, rollout_steps=cfg.rollout_steps,
                              updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype)
