@@ -21,6 +21,23 @@ def cli(main):
     return wrapped
 
 
+def exit_on_sigint(message: str):
+    """From now until another handler replaces it, Ctrl-C prints `message` and exits 130 at once. A handler
+    that exits, not a KeyboardInterrupt: the exception is lost when it lands in a garbage-collection
+    callback (jax registers one; Python prints "Exception ignored" and the program runs on; a fresh
+    clone's CI hit this), and interpreter teardown can crash while XLA threads are interrupted mid-compile."""
+    import os
+    import signal
+    import sys
+
+    def handler(*_):
+        print(message, file=sys.stderr)
+        sys.stderr.flush()
+        os._exit(130)
+
+    signal.signal(signal.SIGINT, handler)
+
+
 def closest(name: str, options, n: int = 3) -> str:
     """' (did you mean: a, b?)' for a misspelt name, or '' when nothing is close."""
     import difflib

@@ -16,7 +16,8 @@ MATMUL_DTYPES = ("float32", "bfloat16")
 def bf16_matmul(x, w):
     """x @ w with bfloat16 operands and float32 accumulation and result, backward likewise (the cotangent is
     rounded to bfloat16 for the two gradient products). XLA:CPU runs this form on the AMX units through
-    YNNPACK, 4-5x its float32 product here; a bfloat16 *result* (plain bf16 @ bf16) is no faster than float32.
+    YNNPACK, 3.5x (the LSTM's 256 x 983 x 2048) to 5.6x (2048^3) its float32 product here; a bfloat16
+    *result* (plain bf16 @ bf16) is no faster than float32.
     Autodiff of the mixed form would run the backward products in float32, hence the hand-written rule."""
     return _bf16_dot(x, w)
 
@@ -65,9 +66,9 @@ def _attention_weights(q, k):
 @jax.custom_vjp
 def attend(q, k, v):
     """softmax(Q K^T) V over (B, n, d) arrays. The backward recomputes the (B, n, n) weights rather than
-    keeping them for every rollout step (that store, its zero fill and its reads were a third of a training
-    step), and takes the transposed products as explicit transposes, which XLA:CPU runs far faster than a
-    contraction over the major axis."""
+    keeping them for every rollout step (that store, its zero fill and its reads were an eighth of a training
+    step, and most of its memory), and takes the transposed products through explicit transposes (5% faster
+    on XLA:CPU than contracting over the major axis). Attention as a whole is 1.5x faster."""
     return jnp.einsum("bnm,bmd->bnd", _attention_weights(q, k), v)
 
 

@@ -18,18 +18,23 @@ import time
 from importlib import metadata
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+from zson_jax.errors import UserError, cli, exit_on_sigint
 
-from zson_jax import env as E
-from zson_jax import evaluate as EV
-from zson_jax import learning as Lr
-from zson_jax.config import RUN_INDEPENDENT, TrainConfig, parse_overrides, to_dict
-from zson_jax.errors import UserError, cli
-from zson_jax.ithor import package_path
-from zson_jax.scenes import load_bank
-from zson_jax.vocab import parse_split
+EARLY_INTERRUPT = "interrupted before the first update (nothing to checkpoint); rerun with resume=true"
+if __name__ == "__main__":  # `python -m zson_jax.train`: a Ctrl-C during the imports below exits cleanly too
+    exit_on_sigint(EARLY_INTERRUPT)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from zson_jax import env as E  # noqa: E402
+from zson_jax import evaluate as EV  # noqa: E402
+from zson_jax import learning as Lr  # noqa: E402
+from zson_jax.config import RUN_INDEPENDENT, TrainConfig, parse_overrides, to_dict  # noqa: E402
+from zson_jax.ithor import package_path  # noqa: E402
+from zson_jax.scenes import load_bank  # noqa: E402
+from zson_jax.vocab import parse_split  # noqa: E402
 
 
 class Experiment:
@@ -235,6 +240,8 @@ def run(cfg: TrainConfig) -> dict:
         print(f"interrupted: checkpoint {host['updates']} saved in {out}; rerun with resume=true to continue",
               file=sys.stderr)
         return {"interrupted": True}
+    exit_on_sigint(f"interrupted during the final evaluation: checkpoint {host['updates']} is saved in {out}; "
+                   f"rerun with resume=true to evaluate")
     print(f"compile {compile_s:.1f} s; evaluating on the 40 test scenes ...", file=sys.stderr)
     res = ex.evaluate(runner.params, episodes, seed=cfg.eval_seed)
     rnd = ex.evaluate(runner.params, episodes, seed=cfg.eval_seed, random_policy=True)
@@ -247,11 +254,12 @@ def run(cfg: TrainConfig) -> dict:
 
 @cli
 def main(argv) -> int:
+    exit_on_sigint(EARLY_INTERRUPT)  # set-up and compilation; the training loop installs its own handler
     try:
         res = run(parse_overrides(TrainConfig, argv))
         return 130 if res.get("interrupted") else 0
-    except KeyboardInterrupt:  # before the training loop (set-up, compilation): no update to save yet
-        print("interrupted before the first update (nothing to checkpoint); rerun with resume=true", file=sys.stderr)
+    except KeyboardInterrupt:  # only if a library restored the default handler during set-up
+        print(EARLY_INTERRUPT, file=sys.stderr)
         sys.stderr.flush()
         os._exit(130)  # skip interpreter teardown: XLA threads interrupted mid-compile can crash it
 
