@@ -10,7 +10,7 @@ from conftest import make_scene, obj
 from zson_jax import env as E
 from zson_jax import geometry as geo
 from zson_jax.embeddings import cosine_matrix
-from zson_jax.scenes import build_bank, pose_index
+from zson_jax.scenes import NUM_HOR, NUM_ROT, build_bank, pose_index
 from zson_jax.vocab import TARGET_INDEX, VOCAB_INDEX, parse_split
 
 EYE = geo.EYE_HEIGHT
@@ -226,7 +226,7 @@ def test_reset_draws_only_usable_episodes_uniformly(bank):
     assert np.asarray(b.is_train)[scene].all()
     rooms = np.asarray(b.room)[scene]
     assert np.abs(np.bincount(rooms, minlength=4) / n - 0.25).max() < 0.015
-    pos = (np.asarray(states.pose) - np.asarray(b.pose_offset)[scene]) // (E.NUM_ROT * E.NUM_HOR)
+    pos = (np.asarray(states.pose) - np.asarray(b.pose_offset)[scene]) // (NUM_ROT * NUM_HOR)
     assert (pos >= 0).all() and (pos < np.asarray(b.num_positions)[scene]).all()
     # Within one scene, the usable target slots are drawn equally often.
     s0 = np.bincount(scene).argmax()

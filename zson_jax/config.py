@@ -50,6 +50,15 @@ PRESETS: dict[str, dict[str, Any]] = {
               "eval_episodes_per_room": 100, "checkpoint_every": 100},
 }
 
+# Keys added after runs were recorded, with the value those runs used (their config.json lacks the key).
+LEGACY_DEFAULTS = {"matmul_dtype": "float32"}
+
+
+def from_saved(saved: dict) -> dict:
+    """A saved config.json as today's keys: what older runs lack takes the value they ran with."""
+    return {**LEGACY_DEFAULTS, **saved}
+
+
 # Keys whose change does not alter what a run computes up to its end (resuming with them changed is allowed):
 # total_episodes only says where to stop, so a finished run can be extended with resume=true.
 RUN_INDEPENDENT = {"out_dir", "resume", "eval_every", "checkpoint_every", "total_episodes"}

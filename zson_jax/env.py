@@ -22,7 +22,7 @@ import numpy as np
 from flax import struct
 
 from zson_jax.embeddings import cosine_matrix
-from zson_jax.scenes import DONE, NUM_HOR, NUM_ROT, SceneBank
+from zson_jax.scenes import DONE, NUM_ROT, SceneBank, pose_index
 from zson_jax.vocab import ROOM_TYPES, TARGETS, Split
 
 STEP_PENALTY = -0.01
@@ -92,10 +92,11 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
     slot_feat[:, :K, 0] = det_class >= 0
     slot_feat[:, :K, 1:] = np.asarray(bank.det_feat)
     # The partial reward's CS_max of a pose's view, per target (Algorithm 1): a lookup instead of K gathers.
-    row_at = row_of_vocab[det_class]  # (P, K), -1 where removed or padded
-    cs_max = np.zeros((P, cos.shape[1]), np.float32)
-    for t in range(cos.shape[1]):
-        cs_max[:, t] = np.where(row_at >= 0, cos[np.maximum(row_at, 0), t], 0.0).max(1)
+    row_at = row_of_vocab[det_class]  # (P, K), -1 where removed or padded (a pad counts as CS 0)
+    cs_max = np.full((P, cos.shape[1]), -np.inf, np.float32)
+    for k in range(K):  # a running max over the slots: each step gathers whole rows of cos
+        r = row_at[:, k]
+        np.maximum(cs_max, np.where((r >= 0)[:, None], cos[np.maximum(r, 0)], 0.0), out=cs_max)
     dev = lambda x: jnp.asarray(x)  # noqa: E731
     return EnvParams(bank=jax.tree.map(jnp.asarray, bank), cos=dev(cos), cos_t=dev(np.ascontiguousarray(cos.T)),
                      row_of_vocab=dev(row_of_vocab), row_slot=dev(row_slot), slot_feat=dev(slot_feat),
@@ -120,7 +121,7 @@ def target_visible(params: EnvParams, pose, target):
 
 
 def start_state(params: EnvParams, scene, slot, pos, rot, max_steps):
-    pose = params.bank.pose_offset[scene] + (pos * NUM_ROT + rot) * NUM_HOR
+    pose = params.bank.pose_offset[scene] + pose_index(pos, rot, 0)
     return EnvState(pose=pose, scene=scene, slot=slot, target=params.bank.target_id[scene, slot],
                     t=jnp.zeros((), jnp.int32), max_steps=jnp.asarray(max_steps, jnp.int32),
                     cs_max=jnp.zeros((), jnp.float32), L=params.bank.L[pose, slot])

@@ -21,7 +21,7 @@ import numpy as np
 from zson_jax import env as E
 from zson_jax.errors import UserError, cli
 from zson_jax.models import SSNet
-from zson_jax.scenes import NUM_ACTIONS, SceneBank
+from zson_jax.scenes import NUM_ACTIONS, NUM_ROT, SceneBank, pose_index
 from zson_jax.vocab import ROOM_TYPES, TARGETS, Split
 
 GROUPS = ("unseen", "seen")
@@ -50,11 +50,11 @@ def make_episodes(bank: SceneBank, split: Split, episodes_per_room: int = 250, s
                 s = rng.choice(scenes)
                 slot = rng.choice(np.flatnonzero(ok[s]))
                 pos = rng.integers(bank.num_positions[s])
-                rot = rng.integers(8)
+                rot = rng.integers(NUM_ROT)
                 rows.append((g, r, s, slot, pos, rot, MAX_STEPS[room]))
     a = np.array(rows, np.int32).reshape(-1, 7)
     ep = {k: a[:, i] for i, k in enumerate(("group", "room", "scene", "slot", "pos", "rot", "max_steps"))}
-    pose = np.asarray(bank.pose_offset)[ep["scene"]] + (ep["pos"] * 8 + ep["rot"]) * 2
+    pose = np.asarray(bank.pose_offset)[ep["scene"]] + pose_index(ep["pos"], ep["rot"], 0)
     ep["L"] = np.asarray(bank.L)[pose, ep["slot"]]
     return ep
 
@@ -160,7 +160,7 @@ class EvalConfig:
 
 @cli
 def main(argv) -> int:
-    from zson_jax.config import TrainConfig, parse_overrides
+    from zson_jax.config import TrainConfig, from_saved, parse_overrides
     from zson_jax.train import Checkpoints, Experiment, atomic_write
 
     ecfg = parse_overrides(EvalConfig, argv)
@@ -168,9 +168,7 @@ def main(argv) -> int:
     if not ecfg.run_dir or not (run_dir / "config.json").exists():
         raise UserError(f"run_dir={ecfg.run_dir!r} is not a run directory (no config.json)")
     try:
-        saved = json.loads((run_dir / "config.json").read_text())
-        saved.setdefault("matmul_dtype", "float32")  # runs made before the option trained in float32
-        cfg = TrainConfig(**saved)
+        cfg = TrainConfig(**from_saved(json.loads((run_dir / "config.json").read_text())))
     except (TypeError, ValueError) as e:
         raise UserError(f"{run_dir / 'config.json'} is not a zson_jax training config: {e}")
     ex = Experiment(cfg)

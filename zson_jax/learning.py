@@ -72,9 +72,14 @@ def optimizer(max_grad_norm):
     return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.scale_by_amsgrad(eps=1e-3))
 
 
+def where_rows(mask, new, old):
+    """Per environment (leading axis), `new` where `mask` holds, else `old`, over matching trees."""
+    return jax.tree.map(lambda a, b: jnp.where(mask.reshape((-1,) + (1,) * (b.ndim - 1)), a, b), new, old)
+
+
 def reset_where(first, tree):
     """Zero the rows of `tree` whose episode starts now (Stoix ScannedRNN style)."""
-    return jax.tree.map(lambda x: jnp.where(first.reshape((-1,) + (1,) * (x.ndim - 1)), jnp.zeros_like(x), x), tree)
+    return where_rows(first, jax.tree.map(jnp.zeros_like, tree), tree)
 
 
 def gae(rewards, values, next_values, dones, gamma, tau):
@@ -142,8 +147,7 @@ def make_train(static: StaticConfig):
                 # Keep what V of a truncated episode's last state needs (its observation before the auto-reset);
                 # it is evaluated once per rollout below, not at every step for every environment.
                 trunc = info["truncated"]
-                tb = jax.tree.map(lambda new, old: jnp.where(trunc.reshape((-1,) + (1,) * (old.ndim - 1)), new, old),
-                                  (sg(carry), info["terminal_obs"], probs), tb)
+                tb = where_rows(trunc, (sg(carry), info["terminal_obs"], probs), tb)
                 tr = {"logits": logits, "value": value, "action": action, "reward": reward, "done": done,
                       "terminated": info["terminated"], "truncated": trunc}
                 d = done.astype(jnp.float32)

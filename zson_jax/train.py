@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 from zson_jax import env as E  # noqa: E402
 from zson_jax import evaluate as EV  # noqa: E402
 from zson_jax import learning as Lr  # noqa: E402
-from zson_jax.config import RUN_INDEPENDENT, TrainConfig, parse_overrides, to_dict  # noqa: E402
+from zson_jax.config import RUN_INDEPENDENT, TrainConfig, from_saved, parse_overrides, to_dict  # noqa: E402
 from zson_jax.ithor import package_path  # noqa: E402
 from zson_jax.scenes import load_bank  # noqa: E402
 from zson_jax.vocab import parse_split  # noqa: E402
@@ -125,10 +125,9 @@ def prepare_out_dir(cfg: TrainConfig) -> Path:
             raise UserError(f"out_dir {out} already holds a run (config.json); pass resume=true to continue it or "
                             f"choose another out_dir")
         try:
-            old = json.loads(conf.read_text())
+            old = from_saved(json.loads(conf.read_text()))
         except json.JSONDecodeError:
             raise UserError(f"{conf} is not valid JSON: cannot resume from it")
-        old.setdefault("matmul_dtype", "float32")  # runs made before the option trained in float32
         new = to_dict(cfg)
         diff = sorted(k for k in new if k not in RUN_INDEPENDENT and old.get(k) != new[k])
         if diff:
