@@ -39,6 +39,7 @@ def assert_user_error(r, msg):
     (["lr=0"], "lr=0.0: must be positive"),
     (["model=ssnt"], "unknown model 'ssnt'"),
     (["matmul_dtype=float16"], "matmul_dtype='float16': must be one of float32, bfloat16"),
+    (["observe=fast"], "observe='fast': must be one of auto, kernel, xla"),
     (["rollout_steps=31"], "rollout_steps=31: must not exceed the training episode limit of 30 steps"),
     (["out_dir=/proc/zson"], "is not writable"),
 ])
@@ -162,3 +163,10 @@ def test_ctrl_c_during_set_up_exits_cleanly(tmp_path):
     _, err = p.communicate(timeout=120)
     assert p.returncode == 130 and "Traceback" not in err, err[-2000:]
     assert "interrupted" in err.strip().splitlines()[-1]
+
+
+def test_observe_kernel_without_a_compiler_is_one_error_line(tmp_path):
+    env = {"CXX": str(tmp_path / "no-such-c++"), "ZSON_JAX_CACHE": str(tmp_path / "cache")}
+    assert_user_error(run("zson_jax.train", *TINY, "observe=kernel", f"out_dir={tmp_path / 'r'}", env=env),
+                      "observe=kernel: the observation kernel is unavailable (no C++ compiler")
+    assert not (tmp_path / "r").exists()  # refused before anything was written

@@ -14,7 +14,8 @@ SCRIPT = textwrap.dedent("""
     bank, _ = load_bank()
     split = parse_split("18_4")
     ep = E.make_params(bank, split)
-    static = Lr.StaticConfig(env=E.EnvConfig(num_rows=len(split.rows)), num_envs=8, rollout_steps=5,
+    # observe="xla" as train uses for devices > 1 (GSPMD would gather the kernel's batch)
+    static = Lr.StaticConfig(env=E.EnvConfig(num_rows=len(split.rows), observe="xla"), num_envs=8, rollout_steps=5,
                              updates_per_call=3)
     init, update, chunk, train, _ = Lr.make_train(static)
     hp = Lr.HParams.make(lr=1e-3)

@@ -38,6 +38,7 @@ class BenchConfig:
     repeats: int = 3
     matmul_size: int = 2048
     matmul_dtype: str = TrainConfig.matmul_dtype  # as training uses by default
+    observe: str = TrainConfig.observe
 
 
 def timed(fn, *args, repeats=3):
@@ -88,7 +89,7 @@ def main(argv) -> int:
     split = parse_split(cfg.split)
     bank, _ = load_bank()
     ep = E.make_params(bank, split)
-    ecfg = E.EnvConfig(num_rows=len(split.rows))
+    ecfg = E.EnvConfig(num_rows=len(split.rows), observe=cfg.observe)
     N = cfg.num_envs
 
     env_loop = make_env_loop(ecfg, N, cfg.env_steps_per_call)
@@ -108,7 +109,7 @@ def main(argv) -> int:
     gf16 = matmul_gflops(cfg.matmul_size, cfg.repeats, jnp.bfloat16)
     train_sps = steps / train_dt
     out = {"device": jax.devices()[0].device_kind, "num_envs": N, "rollout_steps": cfg.rollout_steps,
-           "matmul_dtype": cfg.matmul_dtype,
+           "matmul_dtype": cfg.matmul_dtype, "observe": "kernel" if E.use_kernel(ecfg) else "xla",
            "env_sps": round(N * cfg.env_steps_per_call / env_dt), "train_sps": round(train_sps),
            "compile_s": round(env_compile + train_compile, 2), "env_compile_s": round(env_compile, 2),
            "train_compile_s": round(train_compile, 2),

@@ -19,6 +19,7 @@ class TrainConfig:
     model: str = "ssnet"
     self_attention: bool = True
     matmul_dtype: str = "bfloat16"  # of the LSTM's product (95% of the FLOPs): bfloat16 with float32 sums, or float32
+    observe: str = "auto"  # how observations are built, same bits: kernel (CPU), xla, auto (kernel on 1 CPU device)
     partial_reward: bool = True
     partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
     seed: int = 0
@@ -61,7 +62,8 @@ def from_saved(saved: dict) -> dict:
 
 # Keys whose change does not alter what a run computes up to its end (resuming with them changed is allowed):
 # total_episodes only says where to stop, so a finished run can be extended with resume=true.
-RUN_INDEPENDENT = {"out_dir", "resume", "eval_every", "checkpoint_every", "total_episodes"}
+# observe only picks how the same observations are computed.
+RUN_INDEPENDENT = {"out_dir", "resume", "eval_every", "checkpoint_every", "total_episodes", "observe"}
 
 
 def parse_overrides(cls, argv: list[str]):
@@ -130,6 +132,14 @@ def validate(cfg):
         if cfg.matmul_dtype not in MATMUL_DTYPES:
             raise UserError(f"matmul_dtype={cfg.matmul_dtype!r}: must be one of {', '.join(MATMUL_DTYPES)}"
                             + closest(cfg.matmul_dtype, MATMUL_DTYPES))
+    if hasattr(cfg, "observe"):
+        from zson_jax.env import OBSERVE_IMPLS, EnvConfig, use_kernel
+
+        if cfg.observe not in OBSERVE_IMPLS:
+            raise UserError(f"observe={cfg.observe!r}: must be one of {', '.join(OBSERVE_IMPLS)}"
+                            + closest(cfg.observe, OBSERVE_IMPLS))
+        if cfg.observe == "kernel":
+            use_kernel(EnvConfig(num_rows=1, observe="kernel"))  # builds it now: an error before any output
     if hasattr(cfg, "model") and cfg.model not in MODELS:
         raise UserError(f"unknown model {cfg.model!r}: models are {', '.join(MODELS)}" + closest(cfg.model, MODELS))
     if hasattr(cfg, "split"):

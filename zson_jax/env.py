@@ -21,10 +21,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from zson_jax import kernels
 from zson_jax.embeddings import cosine_matrix
+from zson_jax.errors import UserError
 from zson_jax.scenes import DONE, NUM_ROT, SceneBank, pose_index
 from zson_jax.vocab import ROOM_TYPES, TARGETS, Split
 
+OBSERVE_IMPLS = ("auto", "kernel", "xla")
 STEP_PENALTY = -0.01
 SUCCESS_REWARD = 5.0
 
@@ -36,6 +39,7 @@ class EnvConfig:
     num_rows: int  # detection rows after unseen removal (97, 93, 101, ...)
     max_steps: int = 30  # training episode limit
     partial_reward: bool = True
+    observe: str = "auto"  # "kernel" (CPU, kernels.py), "xla", or "auto": the kernel where it is available
 
 
 @struct.dataclass
@@ -46,6 +50,10 @@ class EnvParams:
     row_of_vocab: jax.Array  # (102,) row of each vocabulary class, -1 if removed; entry 101 (= index -1) pads
     row_slot: jax.Array  # (N, num_rows) int8: detection slot k of each kept row at each pose, K if not visible
     slot_feat: jax.Array  # (N, K + 1, 4) [1, xc, yc, area] of each detection slot; slot K is all zeros
+    det_offset: jax.Array  # (N + 1,) int32: the kept detections of pose p are det_row/det_feat[off[p]:off[p+1]]
+    det_row: jax.Array  # (D,) int8 row of each kept detection (the kernel's compact form of row_slot)
+    det_feat: jax.Array  # (D, 4) [1, xc, yc, area]
+    obs_template: jax.Array  # (22, num_rows, 5) an observation that sees nothing: zeros, CS in column 4
     cs_max: jax.Array  # (N, 22) largest cosine similarity to each target among the kept rows visible at a pose
     room_scenes: jax.Array  # (4, 20) training scenes of each room type usable for training, padded
     room_num_scenes: jax.Array  # (4,)
@@ -91,6 +99,14 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
     slot_feat = np.zeros((P, K + 1, 4), np.float32)
     slot_feat[:, :K, 0] = det_class >= 0
     slot_feat[:, :K, 1:] = np.asarray(bank.det_feat)
+    # The same detections as one compact list (pose-major, slot order) for the CPU kernel: 2.3 per pose on
+    # average, so a pose's detections share a cache line or two instead of a 352-byte dense block.
+    det_offset = np.zeros(P + 1, np.int32)
+    np.cumsum(np.bincount(pose[keep], minlength=P), out=det_offset[1:])
+    det_row = rows[keep].astype(np.int8)
+    det_feat = slot_feat[pose[keep], slot[keep]]
+    obs_template = np.zeros((cos.shape[1], len(split.rows), 5), np.float32)
+    obs_template[:, :, 4] = cos.T
     # The partial reward's CS_max of a pose's view, per target (Algorithm 1): a lookup instead of K gathers.
     row_at = row_of_vocab[det_class]  # (P, K), -1 where removed or padded (a pad counts as CS 0)
     cs_max = np.full((P, cos.shape[1]), -np.inf, np.float32)
@@ -100,13 +116,37 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
     dev = lambda x: jnp.asarray(x)  # noqa: E731
     return EnvParams(bank=jax.tree.map(jnp.asarray, bank), cos=dev(cos), cos_t=dev(np.ascontiguousarray(cos.T)),
                      row_of_vocab=dev(row_of_vocab), row_slot=dev(row_slot), slot_feat=dev(slot_feat),
+                     det_offset=dev(det_offset), det_row=dev(det_row), det_feat=dev(det_feat),
+                     obs_template=dev(obs_template),
                      cs_max=dev(cs_max), room_scenes=dev(room_scenes[:, :counts.max()]),
                      room_num_scenes=dev(counts), slot_ok=dev(slot_ok),
                      partial_reward_scale=jnp.asarray(partial_reward_scale, jnp.float32))
 
 
-def observe(params: EnvParams, pose, target):
-    """(num_rows, 5) [v, xc, yc, area, CS] for one pose; rows of invisible classes are [0, 0, 0, 0, CS]."""
+def use_kernel(cfg: EnvConfig) -> bool:
+    """Whether observations go through the CPU kernel (static: decided when a function is traced)."""
+    if cfg.observe not in OBSERVE_IMPLS:
+        raise UserError(f"observe={cfg.observe!r}: must be one of {', '.join(OBSERVE_IMPLS)}")
+    if cfg.observe == "xla":
+        return False
+    if jax.default_backend() != "cpu":
+        if cfg.observe == "kernel":
+            raise UserError(f"observe=kernel: the kernel runs on the CPU, this backend is {jax.default_backend()}")
+        return False
+    reason = kernels.unavailable_reason()
+    if reason and cfg.observe == "kernel":
+        raise UserError(f"observe=kernel: the observation kernel is unavailable ({reason})")
+    if reason:
+        kernels.warn_unavailable(reason)
+    return reason is None
+
+
+def observe(params: EnvParams, pose, target, kernel: bool = False):
+    """(num_rows, 5) [v, xc, yc, area, CS] for one pose; rows of invisible classes are [0, 0, 0, 0, CS].
+    `kernel`: through the CPU kernel (kernels.py), same bits; else one XLA gather of a 4-float row per row."""
+    if kernel:
+        return kernels.observe(pose, target, params.det_offset, params.det_row, params.det_feat,
+                               params.obs_template)
     det = params.slot_feat[pose][params.row_slot[pose].astype(jnp.int32)]  # (n, 4)
     return jnp.concatenate([det, params.cos_t[target][:, None]], -1)
 
@@ -177,7 +217,7 @@ def reset_from_words(cfg: EnvConfig, params: EnvParams, w):
     slot = jnp.argmax(ok & (jnp.cumsum(ok) == nth + 1))
     pos = uniform_index(w[3], params.bank.num_positions[scene])
     state = start_state(params, scene, slot, pos, rot, cfg.max_steps)
-    return state, observe(params, state.pose, state.target)
+    return state, observe(params, state.pose, state.target, use_kernel(cfg))
 
 
 def transition(cfg: EnvConfig, params: EnvParams, state: EnvState, action):
@@ -204,9 +244,10 @@ def step(cfg: EnvConfig, params: EnvParams, state: EnvState, action, words, term
     done = terminated | truncated
     fresh, _ = reset_from_words(cfg, params, words)
     state_out = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, new)
-    obs = observe(params, state_out.pose, state_out.target)
+    kernel = use_kernel(cfg)
+    obs = observe(params, state_out.pose, state_out.target, kernel)
     info = {"terminated": terminated, "truncated": truncated, "success": success, "length": new.t,
             "L": new.L, "spl": jnp.where(success, new.L / jnp.maximum(new.L, new.t), 0.0)}
     if terminal_obs:
-        info["terminal_obs"] = observe(params, new.pose, new.target)
+        info["terminal_obs"] = observe(params, new.pose, new.target, kernel)
     return state_out, obs, reward, done, info

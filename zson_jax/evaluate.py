@@ -64,6 +64,7 @@ def make_evaluator(self_attention: bool, env_cfg: E.EnvConfig, random_policy: bo
     """A jitted function (params, env_params, episodes, key) -> per-episode success and length."""
     model = SSNet(self_attention=self_attention, matmul_dtype=matmul_dtype)
     T = max(MAX_STEPS.values())
+    kernel = E.use_kernel(env_cfg)
 
     def run(params, env_params, episodes, key):
         n = episodes["scene"].shape[0]
@@ -74,7 +75,7 @@ def make_evaluator(self_attention: bool, env_cfg: E.EnvConfig, random_policy: bo
         def body(c, _):
             state, carry, probs, active, success, length, key = c
             key, k = jax.random.split(key)
-            obs = jax.vmap(E.observe, in_axes=(None, 0, 0))(env_params, state.pose, state.target)
+            obs = jax.vmap(E.observe, in_axes=(None, 0, 0, None))(env_params, state.pose, state.target, kernel)
             if random_policy:
                 logits = jnp.zeros((n, NUM_ACTIONS))
             else:

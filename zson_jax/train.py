@@ -44,7 +44,9 @@ class Experiment:
         self.cfg = cfg
         self.split = parse_split(cfg.split)
         self.bank, self.info = bank_info or load_bank()
-        self.env_cfg = E.EnvConfig(num_rows=len(self.split.rows), partial_reward=cfg.partial_reward)
+        # A sharded run builds observations with XLA: GSPMD cannot split the kernel's batch and would gather it.
+        observe = "xla" if cfg.observe == "auto" and cfg.devices != 1 else cfg.observe
+        self.env_cfg = E.EnvConfig(num_rows=len(self.split.rows), partial_reward=cfg.partial_reward, observe=observe)
         self.env_params = E.make_params(self.bank, self.split, cfg.partial_reward_scale, cfg.glove or None)
         self.static = Lr.StaticConfig(env=self.env_cfg, num_envs=cfg.num_envs, rollout_steps=cfg.rollout_steps,
                                       self_attention=cfg.self_attention, max_grad_norm=cfg.max_grad_norm,

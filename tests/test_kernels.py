@@ -1,0 +1,136 @@
+"""The CPU observation kernel: built here, bit for bit the XLA path (every pose of the real bank, under
+vmap, in env.step and through training), and a clear fallback or error where it cannot be built."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from zson_jax import env as E
+from zson_jax import kernels
+from zson_jax import learning as Lr
+from zson_jax.scenes import NUM_ACTIONS
+from zson_jax.vocab import parse_split
+
+
+@pytest.fixture(scope="module")
+def params(bank):
+    return {s: E.make_params(bank[0], parse_split(s)) for s in ("14_8", "18_4")}
+
+
+def test_kernel_builds_here():
+    assert kernels.unavailable_reason() is None
+    assert E.use_kernel(E.EnvConfig(num_rows=93)) and not E.use_kernel(E.EnvConfig(num_rows=93, observe="xla"))
+
+
+def both(ep):
+    fx = jax.jit(jax.vmap(lambda p, t: E.observe(ep, p, t, False)))
+    fk = jax.jit(jax.vmap(lambda p, t: E.observe(ep, p, t, True)))
+    return fx, fk
+
+
+def test_kernel_equals_xla_on_every_pose(params):
+    ep = params["14_8"]
+    fx, fk = both(ep)
+    P = ep.row_slot.shape[0]
+    rng = np.random.default_rng(0)
+    for lo in range(0, P, 1 << 16):
+        pose = jnp.arange(lo, min(P, lo + (1 << 16)), dtype=jnp.int32)
+        target = jnp.asarray(rng.integers(0, 22, pose.shape[0]), jnp.int32)
+        a, b = fx(pose, target), fk(pose, target)
+        chex.assert_shape(b, (pose.shape[0], 93, 5))
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # out-of-range indices behave as jnp indexing does (wrap negatives, clamp)
+    odd_pose = jnp.array([-1, -P, -P - 5, P, P + 7, 0], jnp.int32)
+    odd_target = jnp.array([-1, 22, 40, -30, 0, 5], jnp.int32)
+    np.testing.assert_array_equal(np.asarray(fx(odd_pose, odd_target)), np.asarray(fk(odd_pose, odd_target)))
+
+
+def test_kernel_under_nested_vmap_and_other_split(params):
+    ep = params["18_4"]  # 97 rows
+    rng = np.random.default_rng(1)
+    pose = jnp.asarray(rng.integers(0, ep.row_slot.shape[0], (3, 40)), jnp.int32)
+    target = jnp.asarray(rng.integers(0, 22, (3, 40)), jnp.int32)
+    nested = lambda k: jax.jit(jax.vmap(jax.vmap(lambda p, t: E.observe(ep, p, t, k))))  # noqa: E731
+    a, b = nested(False)(pose, target), nested(True)(pose, target)
+    chex.assert_shape(b, (3, 40, 97, 5))
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert float(b[..., 0].sum()) > 0  # some detections are visible, so rows were written
+
+
+def test_step_is_the_same_with_either_path(params):
+    ep = params["14_8"]
+    N = 64
+
+    def rollout(observe):
+        cfg = E.EnvConfig(num_rows=93, max_steps=10, observe=observe)
+
+        def run(key):
+            state, obs = jax.vmap(E.reset, in_axes=(None, None, 0))(cfg, ep, jax.random.split(key, N))
+
+            def body(state, k):
+                ka, kw = jax.random.split(k)
+                action = jax.random.randint(ka, (N,), 0, NUM_ACTIONS)
+                state, obs, reward, done, info = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0, None))(
+                    cfg, ep, state, action, E.reset_words(kw, N), True)
+                return state, (obs, reward, done, info["terminal_obs"])
+
+            return obs, jax.lax.scan(body, state, jax.random.split(key, 40))[1]
+
+        return jax.jit(run)(jax.random.PRNGKey(4))
+
+    a, b = rollout("xla"), rollout("kernel")
+    assert int(a[1][2].sum()) > 0  # episodes ended and were reset within the 40 steps
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_training_is_bit_identical_with_either_path(params):
+    ep = params["14_8"]
+    out = []
+    for observe in ("xla", "kernel"):
+        static = Lr.StaticConfig(env=E.EnvConfig(num_rows=93, observe=observe), num_envs=16, rollout_steps=10,
+                                 updates_per_call=3)
+        init, _, chunk, _, _ = Lr.make_train(static)
+        hp = Lr.HParams.make(lr=1e-3)
+        runner, metrics = jax.jit(chunk)(jax.jit(init)(jax.random.PRNGKey(0), hp, ep), hp, ep)
+        out.append((runner.params, runner.obs, metrics))
+    for x, y in zip(jax.tree.leaves(out[0]), jax.tree.leaves(out[1])):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+FALLBACK = textwrap.dedent("""
+    from zson_jax import env as E
+    from zson_jax.errors import UserError
+    print("auto uses kernel:", E.use_kernel(E.EnvConfig(num_rows=93)))
+    try:
+        E.use_kernel(E.EnvConfig(num_rows=93, observe="kernel"))
+    except UserError as e:
+        print("error:", e)
+""")
+
+
+def test_without_a_compiler_auto_falls_back_and_kernel_is_an_error(tmp_path):
+    env = dict(os.environ, CXX=str(tmp_path / "no-such-c++"), ZSON_JAX_CACHE=str(tmp_path / "cache"))
+    r = subprocess.run([sys.executable, "-c", FALLBACK], capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "auto uses kernel: False" in r.stdout
+    assert "error: observe=kernel: the observation kernel is unavailable (no C++ compiler" in r.stdout
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "using the XLA path" in lines[0], r.stderr
+
+
+def test_build_is_cached_by_source(tmp_path, monkeypatch):
+    monkeypatch.setenv("ZSON_JAX_CACHE", str(tmp_path))
+    src = tmp_path / "k.cc"
+    src.write_text('extern "C" int zson_probe() { return 1; }\n')
+    lib = kernels._build(src)
+    assert lib.exists() and kernels._build(src) == lib  # the second call finds it
+    src.write_text('extern "C" int zson_probe() { return 2; }\n')
+    assert kernels._build(src) != lib  # an edit rebuilds under a new name
