@@ -137,6 +137,7 @@ def test_bench_prints_one_json_line():
               "matmul_gflops", "matmul_bf16_gflops", "mfu", "mfu_bf16"):
         assert k in out and out[k] >= 0, k
     assert out["num_envs"] == 8 and out["flops_per_step"] > 1e6  # an LSTM 512 forward alone is ~4 MFLOP
+    assert out["observe"] == "kernel"  # auto takes the kernel here (a compiler is installed)
     assert_user_error(run("zson_jax.bench", "num_envs=x"), "expected a value of type int")
 
 

@@ -211,6 +211,9 @@ def test_random_words_deterministic_and_uniform():
     counts = np.bincount((a >> 28).ravel(), minlength=16)
     expected = a.size / 16
     assert ((counts - expected) ** 2 / expected).sum() < 37.7
+    # hash_words is the same draw from a seed made beforehand (the bench's loop draws all seeds at once)
+    seed = jax.random.bits(jax.random.PRNGKey(0), (2,), jnp.uint32)
+    np.testing.assert_array_equal(np.asarray(E.hash_words(seed, (4096, 4))), a)
 
 
 def test_reset_draws_only_usable_episodes_uniformly(bank):

@@ -64,20 +64,24 @@ def matmul_gflops(n: int, repeats: int, dtype=jnp.float32) -> float:
 def make_env_loop(ecfg: E.EnvConfig, num_envs: int, num_steps: int):
     """(key, env_params) -> a scalar: `num_steps` steps of random actions over `num_envs` environments, what
     env_sps measures. The observation is carried, so that every step writes it whole (as a rollout does),
-    and read once at the end; random actions cost one PRNG word each."""
+    and read once at the end. The randomness (a random action and the auto-reset words of every environment)
+    is hashed from per-step seeds drawn before the loop in one threefry call (`env.hash_words`): XLA:CPU
+    runs threefry as a loop of small kernels, and three of them per step were a third of its time at 256
+    environments."""
 
     def env_loop(key, ep):
-        state, obs = jax.vmap(E.reset, in_axes=(None, None, 0))(ecfg, ep, jax.random.split(key, num_envs))
+        k_reset, k_steps = jax.random.split(key)
+        state, obs = jax.vmap(E.reset, in_axes=(None, None, 0))(ecfg, ep, jax.random.split(k_reset, num_envs))
+        seeds = jax.random.bits(k_steps, (num_steps, 2, 2), jnp.uint32)
 
-        def body(c, _):
-            state, obs, key, acc = c
-            key, ka, ks = jax.random.split(key, 3)
-            action = E.uniform_index(E.random_words(ka, (num_envs,)), NUM_ACTIONS)
+        def body(c, seed):
+            state, obs, acc = c
+            action = E.uniform_index(E.hash_words(seed[0], (num_envs,)), NUM_ACTIONS)
             state, obs, reward, _, _ = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0))(
-                ecfg, ep, state, action, E.reset_words(ks, num_envs))
-            return (state, obs, key, acc + reward.sum()), None
+                ecfg, ep, state, action, E.hash_words(seed[1], (num_envs, E.RESET_WORDS)))
+            return (state, obs, acc + reward.sum()), None
 
-        (_, obs, _, acc), _ = jax.lax.scan(body, (state, obs, key, jnp.zeros(())), None, length=num_steps)
+        (_, obs, acc), _ = jax.lax.scan(body, (state, obs, jnp.zeros(())), seeds)
         return acc + obs.sum()
 
     return env_loop

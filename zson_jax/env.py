@@ -191,7 +191,12 @@ def random_words(key, shape):
     auto-reset words with threefry itself took 40% of an environment step on the CPU (its rounds run as a
     loop of small kernels). Like threefry, this is pure integer arithmetic: the same key gives the same words
     on every backend."""
-    seed = jax.random.bits(key, (2,), jnp.uint32)
+    return hash_words(jax.random.bits(key, (2,), jnp.uint32), shape)
+
+
+def hash_words(seed, shape):
+    """`random_words` from its (2,) uint32 seed: a loop that draws every step's seeds before it starts (one
+    threefry call for all of them) runs no threefry inside."""
     counter = jnp.arange(np.prod(shape, dtype=int), dtype=jnp.uint32).reshape(shape)
     return _mix32(_mix32(counter + seed[0]) ^ seed[1])
 
