@@ -167,7 +167,7 @@ def test_ctrl_c_during_set_up_exits_cleanly(tmp_path):
 
 
 def test_observe_kernel_without_a_compiler_is_one_error_line(tmp_path):
-    env = {"CXX": str(tmp_path / "no-such-c++"), "ZSON_JAX_CACHE": str(tmp_path / "cache")}
+    env = {"CXX": str(tmp_path / "no-such-c++"), "ZSON_CACHE": str(tmp_path / "cache")}
     assert_user_error(run("zson_jax.train", *TINY, "observe=kernel", f"out_dir={tmp_path / 'r'}", env=env),
                       "observe=kernel: the observation kernel is unavailable (no C++ compiler")
     assert not (tmp_path / "r").exists()  # refused before anything was written

@@ -117,7 +117,7 @@ FALLBACK = textwrap.dedent("""
 
 
 def test_without_a_compiler_auto_falls_back_and_kernel_is_an_error(tmp_path):
-    env = dict(os.environ, CXX=str(tmp_path / "no-such-c++"), ZSON_JAX_CACHE=str(tmp_path / "cache"))
+    env = dict(os.environ, CXX=str(tmp_path / "no-such-c++"), ZSON_CACHE=str(tmp_path / "cache"))
     r = subprocess.run([sys.executable, "-c", FALLBACK], capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "auto uses kernel: False" in r.stdout
@@ -127,7 +127,7 @@ def test_without_a_compiler_auto_falls_back_and_kernel_is_an_error(tmp_path):
 
 
 def test_build_is_cached_by_source(tmp_path, monkeypatch):
-    monkeypatch.setenv("ZSON_JAX_CACHE", str(tmp_path))
+    monkeypatch.setenv("ZSON_CACHE", str(tmp_path))
     src = tmp_path / "k.cc"
     src.write_text('extern "C" int zson_probe() { return 1; }\n')
     lib = kernels._build(src)

@@ -2,8 +2,8 @@
 
 One for now: the SSNet observation (csrc/observe.cc; env.observe explains the layout and keeps the XLA
 path, which GPUs and sharded runs use). The source is compiled once per machine with the system's C++
-compiler (`$CXX`, else `c++`) against the FFI headers that jaxlib ships, into `$ZSON_JAX_CACHE` (default
-~/.cache/zson_jax), named by a hash of the source, jaxlib's version and the flags, so that an edit or
+compiler (`$CXX`, else `c++`) against the FFI headers that jaxlib ships, into the scene bank's cache
+(`scenes.cache_dir()`: `$ZSON_CACHE`, else ~/.cache/zson_jax), named by a hash of the source, jaxlib's version and the flags, so that an edit or
 an upgrade rebuilds it. Where no compiler is found or the build fails, observe=auto says why on one
 stderr line and falls back to the XLA path (the observations are the same bits either way); observe=kernel
 is then an error.
@@ -25,12 +25,10 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from zson_jax.scenes import cache_dir
+
 OBSERVE_TARGET = "zson_observe"
 FLAGS = ["-O3", "-std=c++17", "-shared", "-fPIC", "-w"]  # no -march: the cache may be shared between hosts
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("ZSON_JAX_CACHE", Path.home() / ".cache" / "zson_jax"))
 
 
 def _build(src: Path) -> Path:
