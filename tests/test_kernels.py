@@ -134,3 +134,16 @@ def test_build_is_cached_by_source(tmp_path, monkeypatch):
     assert lib.exists() and kernels._build(src) == lib  # the second call finds it
     src.write_text('extern "C" int zson_probe() { return 2; }\n')
     assert kernels._build(src) != lib  # an edit rebuilds under a new name
+
+
+def test_kernel_with_one_side_unbatched_and_refusing_batched_tables(params):
+    ep = params["14_8"]
+    pose = jnp.arange(1000, 1100, dtype=jnp.int32)
+    for in_axes, args in [((None, 0, None), (pose, jnp.int32(3))), ((None, None, 0), (jnp.int32(7), pose % 22))]:
+        a, b = (jax.jit(jax.vmap(lambda e, p, t: E.observe(e, p, t, k), in_axes=in_axes))(ep, *args)
+                for k in (False, True))
+        chex.assert_shape(b, (100, 93, 5))
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    stacked = jax.tree.map(lambda x: jnp.stack([x, x]), ep)  # a vmap over the tables themselves
+    with pytest.raises(Exception, match="use observe=xla"):
+        jax.jit(jax.vmap(lambda e: E.observe(e, jnp.int32(5), jnp.int32(2), True)))(stacked).block_until_ready()

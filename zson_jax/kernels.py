@@ -77,8 +77,13 @@ def warn_unavailable(reason: str) -> None:
 
 
 def observe(pose, target, det_offset, det_row, det_feat, obs_template):
-    """(num_rows, 5) observation of one pose (vmap it; the batch reaches the kernel whole)."""
+    """(num_rows, 5) observation of one pose (vmap it; the batch reaches the kernel whole). The tables must
+    not be vmapped over, and pose and target batched alike or one of them not at all (else the kernel says
+    to use observe=xla)."""
+    reason = unavailable_reason()  # builds and registers it, if this is the first use
+    if reason:
+        raise RuntimeError(f"observation kernel unavailable: {reason}")
     n = obs_template.shape[-2]
-    call = jax.ffi.ffi_call(OBSERVE_TARGET, jax.ShapeDtypeStruct(pose.shape + (n, 5), jnp.float32),
-                            vmap_method="expand_dims")
+    shape = jnp.broadcast_shapes(pose.shape, target.shape) + (n, 5)
+    call = jax.ffi.ffi_call(OBSERVE_TARGET, jax.ShapeDtypeStruct(shape, jnp.float32), vmap_method="expand_dims")
     return call(pose.astype(jnp.int32), target.astype(jnp.int32), det_offset, det_row, det_feat, obs_template)

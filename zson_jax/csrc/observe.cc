@@ -34,23 +34,25 @@ struct Tables {
   const float *feat, *tmpl;
   float* out;
   int64_t n, T, P, D;
+  int64_t pose_step, target_step;  // 1, or 0 where vmap left that input unbatched (one value for all)
 };
 
 // Environments [lo, hi).
 void ObserveRange(const Tables& t, int64_t lo, int64_t hi) {
   const int64_t n = t.n, P = t.P, D = t.D;
-  auto first_det = [&](int64_t b) { return WrapClamp(t.offset[WrapClamp(t.pose[b], P)], D + 1); };
+  auto pose_at = [&](int64_t b) { return WrapClamp(t.pose[b * t.pose_step], P); };
+  auto first_det = [&](int64_t b) { return WrapClamp(t.offset[pose_at(b)], D + 1); };
   float* o = t.out + lo * n * 5;
   for (int64_t b = lo; b < hi; ++b, o += n * 5) {
-    if (b + kOffsetAhead < hi) __builtin_prefetch(t.offset + WrapClamp(t.pose[b + kOffsetAhead], P));
+    if (b + kOffsetAhead < hi) __builtin_prefetch(t.offset + pose_at(b + kOffsetAhead));
     if (b + kDetAhead < hi) {
       const int64_t k = first_det(b + kDetAhead);
       __builtin_prefetch(t.row + k);
       __builtin_prefetch(t.feat + k * 4);
       __builtin_prefetch(t.feat + k * 4 + 16);
     }
-    const int64_t p = WrapClamp(t.pose[b], P);
-    std::memcpy(o, t.tmpl + WrapClamp(t.target[b], t.T) * n * 5, n * 5 * sizeof(float));
+    const int64_t p = pose_at(b);
+    std::memcpy(o, t.tmpl + WrapClamp(t.target[b * t.target_step], t.T) * n * 5, n * 5 * sizeof(float));
     const int64_t end = t.offset[p + 1] < D ? t.offset[p + 1] : D;
     for (int64_t k = first_det(b); k < end; ++k) {
       const int64_t r = t.row[k];
@@ -80,19 +82,32 @@ ffi::Error Observe(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> pose, ffi::Buffer
                    ffi::Buffer<ffi::S32> det_offset, ffi::Buffer<ffi::S8> det_row,
                    ffi::Buffer<ffi::F32> det_feat, ffi::Buffer<ffi::F32> obs_template,
                    ffi::ResultBuffer<ffi::F32> out) {
-  // Under vmap ("expand_dims") the tables arrive with leading unit dimensions: only sizes matter here.
+  // Under vmap ("expand_dims") the tables arrive with leading unit dimensions, or larger ones where the
+  // tables themselves were vmapped over, which this kernel does not do (observe=xla does).
+  auto unbatched = [](auto dims, size_t rank) {
+    if (dims.size() < rank) return false;
+    for (size_t i = 0; i + rank < dims.size(); ++i)
+      if (dims[i] != 1) return false;
+    return true;
+  };
+  if (!unbatched(det_offset.dimensions(), 1) || !unbatched(det_row.dimensions(), 1) ||
+      !unbatched(det_feat.dimensions(), 2) || !unbatched(obs_template.dimensions(), 3))
+    return ffi::Error::InvalidArgument("observe: the kernel takes one set of tables; to vmap over EnvParams use observe=xla");
   const auto tdims = obs_template.dimensions();
-  if (tdims.size() < 3 || tdims.back() != 5) return ffi::Error::InvalidArgument("observe: template is not (T, n, 5)");
+  if (tdims.back() != 5) return ffi::Error::InvalidArgument("observe: template is not (T, n, 5)");
   Tables t{pose.typed_data(), target.typed_data(), det_offset.typed_data(), det_row.typed_data(),
-           det_feat.typed_data(), obs_template.typed_data(), out->typed_data(), 0, 0, 0, 0};
+           det_feat.typed_data(), obs_template.typed_data(), out->typed_data(), 0, 0, 0, 0, 1, 1};
   t.n = tdims[tdims.size() - 2];
   t.T = obs_template.element_count() / (t.n * 5);
   t.P = det_offset.element_count() - 1;
   t.D = det_row.element_count();
-  const int64_t B = pose.element_count();
-  if (t.P < 1 || t.T < 1 || det_feat.element_count() != t.D * 4 || target.element_count() != B ||
-      out->element_count() != B * t.n * 5)
-    return ffi::Error::InvalidArgument("observe: inconsistent table or batch sizes");
+  const int64_t B = out->element_count() / (t.n * 5);
+  t.pose_step = pose.element_count() == 1 ? 0 : 1;
+  t.target_step = target.element_count() == 1 ? 0 : 1;
+  if (t.P < 1 || t.T < 1 || det_feat.element_count() != t.D * 4)
+    return ffi::Error::InvalidArgument("observe: inconsistent table sizes");
+  if ((t.pose_step && pose.element_count() != B) || (t.target_step && target.element_count() != B))
+    return ffi::Error::InvalidArgument("observe: pose and target are batched differently; use observe=xla");
   const int64_t chunks = (B + kChunk - 1) / kChunk;
   const int64_t helpers = std::min<int64_t>(pool.num_threads(), chunks) - 1;
   if (helpers <= 0) {
