@@ -66,8 +66,8 @@ def make_env_loop(ecfg: E.EnvConfig, num_envs: int, num_steps: int):
     env_sps measures. The observation is carried, so that every step writes it whole (as a rollout does),
     and read once at the end. The randomness (a random action and the auto-reset words of every environment)
     is hashed from per-step seeds drawn before the loop in one threefry call (`env.hash_words`): XLA:CPU
-    runs threefry as a loop of small kernels, and three of them per step were a third of its time at 256
-    environments."""
+    runs threefry as a loop of small kernels, three of which per step cost 5% of the loop's time at 256
+    environments (docs/performance.md)."""
 
     def env_loop(key, ep):
         k_reset, k_steps = jax.random.split(key)
