@@ -93,6 +93,15 @@ def test_reproducible_and_guarded_out_dir(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     ev = json.loads((a / "eval.json").read_text())
     assert ev["unseen"] == ea["unseen"] and ev["seen"] == ea["seen"]
+    # extending the finished run gives what a run of that length from scratch gives, and config.json then
+    # states the new length
+    r = run("zson_jax.train", *TINY, "total_episodes=90", f"out_dir={a}", "resume=true")
+    assert r.returncode == 0, r.stderr[-2000:]
+    saved = json.loads((a / "config.json").read_text())
+    assert saved["total_episodes"] == 90 and saved["resume"] is False
+    r = run("zson_jax.train", *TINY, "total_episodes=90", f"out_dir={b}_90")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert read_run(a) == read_run(Path(f"{b}_90"))
 
 
 def test_sigkill_then_resume_matches_uninterrupted(tmp_path):

@@ -122,6 +122,7 @@ class Checkpoints:
 def prepare_out_dir(cfg: TrainConfig) -> Path:
     out = Path(cfg.out_dir)
     conf = out / "config.json"
+    updated = None
     if conf.exists():
         if not cfg.resume:
             raise UserError(f"out_dir {out} already holds a run (config.json); pass resume=true to continue it or "
@@ -135,6 +136,10 @@ def prepare_out_dir(cfg: TrainConfig) -> Path:
         if diff:
             changes = ", ".join(f"{k}: {old.get(k)!r} -> {new[k]!r}" for k in diff)
             raise UserError(f"checkpoint in {out} is from a different config ({changes})")
+        # The run-independent keys as this resume sets them (a raised total_episodes says how long the run
+        # now is), so that config.json keeps describing the run; resume itself stays as first recorded.
+        new["resume"] = old.get("resume", False)
+        updated = new if new != old else None
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".write_test"
@@ -142,6 +147,8 @@ def prepare_out_dir(cfg: TrainConfig) -> Path:
         probe.unlink()
     except OSError as e:
         raise UserError(f"out_dir {out} is not writable: {e.strerror}")
+    if conf.exists() and updated is not None:
+        atomic_write(conf, json.dumps(updated, indent=1))
     if not conf.exists():
         atomic_write(conf, json.dumps(to_dict(cfg), indent=1))
         atomic_write(out / "versions.json", json.dumps(versions(), indent=1))
