@@ -3,10 +3,10 @@
 One for now: the SSNet observation (csrc/observe.cc; env.observe explains the layout and keeps the XLA
 path, which GPUs and sharded runs use). The source is compiled once per machine with the system's C++
 compiler (`$CXX`, else `c++`) against the FFI headers that jaxlib ships, into the scene bank's cache
-(`scenes.cache_dir()`: `$ZSON_CACHE`, else ~/.cache/zson_jax), named by a hash of the source, jaxlib's version and the flags, so that an edit or
-an upgrade rebuilds it. Where no compiler is found or the build fails, observe=auto says why on one
-stderr line and falls back to the XLA path (the observations are the same bits either way); observe=kernel
-is then an error.
+(`scenes.cache_dir()`: `$ZSON_CACHE`, else ~/.cache/zson_jax), named by a hash of the source, jaxlib's
+version and the flags, so that an edit or an upgrade rebuilds it. Where no compiler is found or the build
+fails, observe=auto says why on one stderr line and falls back to the XLA path (the observations are the
+same bits either way); observe=kernel is then an error.
 """
 
 from __future__ import annotations
