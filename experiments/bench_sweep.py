@@ -17,8 +17,9 @@ if __name__ == "__main__":
     with open(OUT, "w") as f:
         for n, (dtype, observe) in ((n, r) for n in sizes for r in RUNS):
             upc = max(1, min(10, 20480 // (n * 20)))
-            r = subprocess.run([sys.executable, "-m", "zson_jax.bench", f"num_envs={n}", f"updates_per_call={upc}",
-                                "repeats=2", f"matmul_dtype={dtype}", f"observe={observe}"], capture_output=True, text=True)
+            args = [f"num_envs={n}", f"updates_per_call={upc}", "repeats=2", f"matmul_dtype={dtype}",
+                    f"observe={observe}"]
+            r = subprocess.run([sys.executable, "-m", "zson_jax.bench", *args], capture_output=True, text=True)
             line = r.stdout.strip().splitlines()[-1] if r.returncode == 0 else json.dumps(
                 {"num_envs": n, "error": r.stderr.strip().splitlines()[-1]})
             print(line, flush=True)

@@ -92,7 +92,8 @@ ffi::Error Observe(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> pose, ffi::Buffer
   };
   if (!unbatched(det_offset.dimensions(), 1) || !unbatched(det_row.dimensions(), 1) ||
       !unbatched(det_feat.dimensions(), 2) || !unbatched(obs_template.dimensions(), 3))
-    return ffi::Error::InvalidArgument("observe: the kernel takes one set of tables; to vmap over EnvParams use observe=xla");
+    return ffi::Error::InvalidArgument(
+        "observe: the kernel takes one set of tables; to vmap over EnvParams use observe=xla");
   const auto tdims = obs_template.dimensions();
   if (tdims.back() != 5) return ffi::Error::InvalidArgument("observe: template is not (T, n, 5)");
   Tables t{pose.typed_data(), target.typed_data(), det_offset.typed_data(), det_row.typed_data(),
