@@ -30,9 +30,12 @@ def test_kernel_builds_here():
 
 
 def both(ep):
-    fx = jax.jit(jax.vmap(lambda p, t: E.observe(ep, p, t, False)))
-    fk = jax.jit(jax.vmap(lambda p, t: E.observe(ep, p, t, True)))
-    return fx, fk
+    """The two paths, jitted with the tables as an argument (not closed over: XLA would fold them in)."""
+    def call(kernel):
+        return jax.jit(jax.vmap(lambda e, p, t: E.observe(e, p, t, kernel), in_axes=(None, 0, 0)))
+
+    fx, fk = call(False), call(True)
+    return (lambda p, t: fx(ep, p, t)), (lambda p, t: fk(ep, p, t))
 
 
 def test_kernel_equals_xla_on_every_pose(params):
@@ -57,8 +60,11 @@ def test_kernel_under_nested_vmap_and_other_split(params):
     rng = np.random.default_rng(1)
     pose = jnp.asarray(rng.integers(0, ep.row_slot.shape[0], (3, 40)), jnp.int32)
     target = jnp.asarray(rng.integers(0, 22, (3, 40)), jnp.int32)
-    nested = lambda k: jax.jit(jax.vmap(jax.vmap(lambda p, t: E.observe(ep, p, t, k))))  # noqa: E731
-    a, b = nested(False)(pose, target), nested(True)(pose, target)
+    def nested(k):
+        inner = jax.vmap(lambda e, p, t: E.observe(e, p, t, k), in_axes=(None, 0, 0))
+        return jax.jit(jax.vmap(inner, in_axes=(None, 0, 0)))
+
+    a, b = nested(False)(ep, pose, target), nested(True)(ep, pose, target)
     chex.assert_shape(b, (3, 40, 97, 5))
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert float(b[..., 0].sum()) > 0  # some detections are visible, so rows were written
@@ -71,7 +77,7 @@ def test_step_is_the_same_with_either_path(params):
     def rollout(observe):
         cfg = E.EnvConfig(num_rows=93, max_steps=10, observe=observe)
 
-        def run(key):
+        def run(ep, key):
             state, obs = jax.vmap(E.reset, in_axes=(None, None, 0))(cfg, ep, jax.random.split(key, N))
 
             def body(state, k):
@@ -83,7 +89,7 @@ def test_step_is_the_same_with_either_path(params):
 
             return obs, jax.lax.scan(body, state, jax.random.split(key, 40))[1]
 
-        return jax.jit(run)(jax.random.PRNGKey(4))
+        return jax.jit(run)(ep, jax.random.PRNGKey(4))
 
     a, b = rollout("xla"), rollout("kernel")
     assert int(a[1][2].sum()) > 0  # episodes ended and were reset within the 40 steps

@@ -147,7 +147,7 @@ def prepare_out_dir(cfg: TrainConfig) -> Path:
         probe.unlink()
     except OSError as e:
         raise UserError(f"out_dir {out} is not writable: {e.strerror}")
-    if conf.exists() and updated is not None:
+    if updated is not None:  # only set when resuming an existing run
         atomic_write(conf, json.dumps(updated, indent=1))
     if not conf.exists():
         atomic_write(conf, json.dumps(to_dict(cfg), indent=1))
