@@ -223,7 +223,8 @@ def test_reset_draws_only_usable_episodes_uniformly(bank):
     p = E.make_params(b, split)
     cfg = E.EnvConfig(num_rows=len(split.rows))
     n = 20000
-    states, _ = jax.jit(jax.vmap(lambda w: E.reset_from_words(cfg, p, w)))(E.reset_words(jax.random.PRNGKey(3), n))
+    draw = jax.jit(jax.vmap(lambda p, w: E.reset_from_words(cfg, p, w), in_axes=(None, 0)))  # tables as an argument
+    states, _ = draw(p, E.reset_words(jax.random.PRNGKey(3), n))
     scene, slot = np.asarray(states.scene), np.asarray(states.slot)
     assert np.asarray(p.slot_ok)[scene, slot].all()
     assert np.asarray(b.is_train)[scene].all()
