@@ -203,7 +203,9 @@ def shard_runner(runner: Runner, mesh) -> Runner:
     """Data parallelism with jax.sharding: the environment batch (every per-env array) is split over the
     mesh's `data` axis, parameters and optimizer state are replicated. Under jit, GSPMD then runs each
     device's environments locally and all-reduces the batch-mean gradients, so one program serves one
-    device, several, or several hosts (after `jax.distributed.initialize()`, with a mesh over all devices)."""
+    device, several, or several hosts (after `jax.distributed.initialize()`, with a mesh over all devices).
+    Build the EnvConfig with observe="xla" for such a run (train does): GSPMD cannot split the CPU
+    observation kernel's batch and would gather it to every device."""
     from jax.sharding import NamedSharding, PartitionSpec
 
     batch = NamedSharding(mesh, PartitionSpec("data"))
