@@ -10,8 +10,9 @@ import statistics
 import sys
 from pathlib import Path
 
+from zson_jax import models
 from zson_jax.config import from_saved
-from zson_jax.evaluate import table
+from zson_jax.evaluation import table
 
 ROOT = Path(__file__).resolve().parent.parent
 KEEP = ("config.json", "versions.json", "eval.json", "eval_random.json", "metrics.jsonl", "timing.jsonl")
@@ -64,13 +65,15 @@ def main(argv):
         timing = [json.loads(ln) for ln in (d / "timing.jsonl").read_text().splitlines()]
         secs = sum(t["seconds"] for t in timing)
         last = metrics[-1]
-        overrides = " ".join(f"{k}={cfg[k]}" for k in ("split", "num_envs", "lr", "total_episodes", "eval_every",
+        label = models.get(cfg["model"]).label
+        overrides = " ".join(f"{k}={cfg[k]}" for k in ("model", "split", "num_envs", "lr", "total_episodes", "eval_every",
                                                          "eval_episodes_per_room", "seed", "matmul_dtype"))
         lines += [f"## {d.name}", "", f"`python -m zson_jax.train {overrides} out_dir=runs/{d.name}`", "",
                   f"{last['episodes']} training episodes, {last['env_steps']} env steps in {secs / 60:.1f} min of "
                   f"update time ({last['env_steps'] / secs:,.0f} env steps/s, 2-core CPU); final running "
                   f"training SR {last['train_SR']:.1f}%.", "",
-                  table({"SSNet (this run)": ev, "Random (same evaluator)": rnd}, cfg["split"]), ""]
+                  table({f"{label} (this run)": ev, "Random (same evaluator)": rnd}, cfg["split"],
+                        paper=("Random", label)), ""]
         evals = [(m["episodes"], m["eval"]) for m in metrics if "eval" in m]
         if evals:
             lines += ["Evaluations during training (L>=1 SR):", "", "| episodes | unseen SR | seen SR |",

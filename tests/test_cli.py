@@ -37,7 +37,9 @@ def assert_user_error(r, msg):
     (["num_envs=0"], "num_envs=0: must be positive"),
     (["total_episodes=-5"], "total_episodes=-5: must be positive"),
     (["lr=0"], "lr=0.0: must be positive"),
-    (["model=ssnt"], "unknown model 'ssnt'"),
+    (["model=ssnt"], "unknown model 'ssnt': models are ssnet, zs_baseline, mjolnir, random"),
+    (["model=random"], "model=random has no parameters to train; evaluate it with"),
+    (["model=mjolnir", "self_attention=false"], "self_attention=false is SSNet's ablation"),
     (["matmul_dtype=float16"], "matmul_dtype='float16': must be one of float32, bfloat16"),
     (["observe=fast"], "observe='fast': must be one of auto, kernel, xla"),
     (["rollout_steps=31"], "rollout_steps=31: must not exceed the training episode limit of 30 steps"),
@@ -61,6 +63,9 @@ def test_missing_word_vectors_and_scene_file(tmp_path):
 
 
 def test_evaluate_bad_input(tmp_path):
+    assert_user_error(run("zson_jax.evaluate"), "pass run_dir=DIR (a training run), or model=random split=SPLIT")
+    assert_user_error(run("zson_jax.evaluate", "model=ssnet"), "model=ssnet is trained: pass run_dir=DIR")
+    assert_user_error(run("zson_jax.evaluate", "model=rand"), "unknown model 'rand'")
     assert_user_error(run("zson_jax.evaluate", f"run_dir={tmp_path}"), "is not a run directory")
     (tmp_path / "config.json").write_text(json.dumps({"split": "18_4"}))
     assert_user_error(run("zson_jax.evaluate", f"run_dir={tmp_path}"), "no checkpoint")
@@ -71,16 +76,50 @@ def read_run(d: Path):
     return (d / "metrics.jsonl").read_text(), json.loads((d / "eval.json").read_text())
 
 
+REFERENCE = Path(__file__).parent / "data"
+
+
+def assert_matches_reference(d: Path, name: str):
+    """A run's outputs equal, byte for byte, those of the same command at ee98d58 (before the model
+    interface): SSNet's recorded runs stay what they were."""
+    for f in ("metrics.jsonl", "eval.json", "eval_random.json"):
+        assert (d / f).read_bytes() == (REFERENCE / name / f).read_bytes(), f
+
+
+def test_ssnet_ablation_matches_reference(tmp_path):
+    d = tmp_path / "sa_off"
+    saved = json.loads((REFERENCE / "ssnet_reference_sa_off" / "config.json").read_text())
+    args = [f"{k}={str(saved[k]).lower() if isinstance(saved[k], bool) else saved[k]}"
+            for k in ("split", "self_attention", "partial_reward", "matmul_dtype", "num_envs", "rollout_steps",
+                      "updates_per_call", "checkpoint_every", "eval_episodes_per_room", "total_episodes")]
+    r = run("zson_jax.train", *args, f"out_dir={d}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert_matches_reference(d, "ssnet_reference_sa_off")
+
+
+def test_random_model_evaluates_without_a_run(tmp_path):
+    out = tmp_path / "rnd"
+    r = run("zson_jax.evaluate", "model=random", "split=18_4", "episodes_per_room=5", f"out_dir={out}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "| Random (5 episodes per room and group) |" in r.stdout and "| Random (paper) |" in r.stdout
+    ev = json.loads((out / "eval_episodes_per_room=5.json").read_text())
+    assert ev["model"] == "random" and ev["split"] == "18_4" and ev["unseen_classes"][0] == "Toaster"
+    assert ev["unseen"]["L>=1"]["episodes"] == 4 * 5 and ev["seen"]["L>=1"]["episodes"] == 4 * 5
+    assert set(ev["seen"]["by_room"]) == {"Kitchen", "LivingRoom", "Bedroom", "Bathroom"}
+    eps = json.loads((out / "episodes_episodes_per_room=5.json").read_text())
+    assert len(eps["scene"]) == 40 and not (out / "eval.json").exists()
+
+
 def test_reproducible_and_guarded_out_dir(tmp_path):
+    # Reproducible: the same command gives, byte for byte, what it gave in another process at another commit
+    # (the stored reference), so a second run here would add nothing.
     a, b = tmp_path / "a", tmp_path / "b"
-    for d in (a, b):
-        r = run("zson_jax.train", *TINY, "total_episodes=60", f"out_dir={d}")
-        assert r.returncode == 0, r.stderr[-3000:]
-        assert "| SSNet (this run" in r.stdout and "| Random (same evaluator) |" in r.stdout
+    r = run("zson_jax.train", *TINY, "total_episodes=60", f"out_dir={a}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "| SSNet (this run" in r.stdout and "| Random (same evaluator) |" in r.stdout
     ma, ea = read_run(a)
-    mb, eb = read_run(b)
-    assert ma == mb and ea == eb and len(ma.splitlines()) >= 2
-    assert json.loads((a / "episodes.json").read_text()) == json.loads((b / "episodes.json").read_text())
+    assert len(ma.splitlines()) >= 2
+    assert_matches_reference(a, "ssnet_reference")
     assert "packages" in json.loads((a / "versions.json").read_text())
     # a second run into the same directory without resume is refused; nothing there is touched
     before = {p: p.read_bytes() for p in a.iterdir() if p.is_file()}
@@ -89,10 +128,18 @@ def test_reproducible_and_guarded_out_dir(tmp_path):
                       "from a different config (lr: 0.0007 -> 0.002)")
     assert before == {p: p.read_bytes() for p in a.iterdir() if p.is_file()}
     # evaluate reproduces the run's own evaluation from its last checkpoint
-    r = run("zson_jax.evaluate", f"run_dir={a}", "episodes_per_room=2")
+    r = run("zson_jax.evaluate", f"run_dir={a}")
     assert r.returncode == 0, r.stderr[-2000:]
     ev = json.loads((a / "eval.json").read_text())
     assert ev["unseen"] == ea["unseen"] and ev["seen"] == ea["seen"]
+    # other settings write files of their own and leave the run's eval.json as it was
+    own = (a / "eval.json").read_bytes()
+    steps = sorted(int(c.name) for c in (a / "checkpoints").iterdir() if c.name.isdigit())
+    r = run("zson_jax.evaluate", f"run_dir={a}", "seed=5", f"checkpoint={steps[0]}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    other = json.loads((a / f"eval_checkpoint={steps[0]},seed=5.json").read_text())
+    assert other["checkpoint"] == steps[0] and (a / f"episodes_checkpoint={steps[0]},seed=5.json").exists()
+    assert (a / "eval.json").read_bytes() == own
     # extending the finished run gives what a run of that length from scratch gives, and config.json then
     # states the new length
     r = run("zson_jax.train", *TINY, "total_episodes=90", f"out_dir={a}", "resume=true")
@@ -102,6 +149,18 @@ def test_reproducible_and_guarded_out_dir(tmp_path):
     r = run("zson_jax.train", *TINY, "total_episodes=90", f"out_dir={b}_90")
     assert r.returncode == 0, r.stderr[-2000:]
     assert read_run(a) == read_run(Path(f"{b}_90"))
+
+
+def test_baseline_model_trains_and_evaluates_from_the_command_line(tmp_path):
+    d = tmp_path / "mj"
+    r = run("zson_jax.train", *TINY, "model=mjolnir", "total_episodes=30", f"out_dir={d}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "| MJOLNIR-o (this run" in r.stdout and "| MJOLNIR-o (paper) |" in r.stdout
+    assert json.loads((d / "config.json").read_text())["model"] == "mjolnir"
+    assert json.loads((d / "eval.json").read_text())["model"] == "mjolnir"
+    r = run("zson_jax.evaluate", f"run_dir={d}", "seed=1")  # restores the model's checkpoint
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((d / "eval_seed=1.json").read_text())["model"] == "mjolnir"
 
 
 def test_sigkill_then_resume_matches_uninterrupted(tmp_path):

@@ -174,7 +174,7 @@ def test_L_on_hand_made_scene(tiny):
 
 
 def test_sr_and_spl_metrics_against_hand_computation():
-    from zson_jax.evaluate import metrics
+    from zson_jax.evaluation import metrics
 
     split = parse_split("18_4")
     # four seen episodes in two rooms: L = 3, 6, 1, 8; lengths 3, 12, 5, 8; successes 1, 1, 0, 1

@@ -8,7 +8,10 @@ import pytest
 
 from zson_jax import env as E
 from zson_jax import learning as Lr
-from zson_jax.models import SSNet, attend, bf16_matmul
+from zson_jax.models import ModelOptions
+from zson_jax.models.layers import lstm_carry
+from zson_jax.models.layers import attend, bf16_matmul
+from zson_jax.models.ssnet import SSNet
 from zson_jax.vocab import parse_split
 
 
@@ -49,8 +52,8 @@ def test_lstm_carry_reset_on_first():
     model = SSNet()
     B, n = 3, 7
     obs = jax.random.normal(jax.random.PRNGKey(0), (B, n, 5))
-    params = model.init(jax.random.PRNGKey(1), SSNet.initial_carry(B), obs, jnp.zeros((B, 6)))
-    carry = jax.tree.map(lambda x: x + 1.0, SSNet.initial_carry(B))
+    params = model.init(jax.random.PRNGKey(1), lstm_carry(B), obs, jnp.zeros((B, 6)))
+    carry = jax.tree.map(lambda x: x + 1.0, lstm_carry(B))
     probs = jnp.full((B, 6), 1 / 6)
     first = jnp.array([True, False, True])
     c_reset, pp = Lr.reset_where(first, (carry, probs))
@@ -60,7 +63,7 @@ def test_lstm_carry_reset_on_first():
         assert (c_reset[0][i] == want).all() and (c_reset[1][i] == want).all()
         assert (pp[i] == (0.0 if first[i] else 1 / 6)).all()
     _, logits_a, _ = model.apply(params, c_reset, obs, pp)
-    _, logits_b, _ = model.apply(params, SSNet.initial_carry(B), obs, jnp.zeros((B, 6)))
+    _, logits_b, _ = model.apply(params, lstm_carry(B), obs, jnp.zeros((B, 6)))
     np.testing.assert_allclose(logits_a[0], logits_b[0], atol=1e-6)  # a reset row equals a fresh start
     assert not np.allclose(logits_a[1], logits_b[1])
 
@@ -69,7 +72,7 @@ def test_ssnet_attention_matches_numpy():
     model = SSNet()
     B, n = 2, 4
     obs = jax.random.normal(jax.random.PRNGKey(3), (B, n, 5))
-    params = model.init(jax.random.PRNGKey(4), SSNet.initial_carry(B), obs, jnp.zeros((B, 6)))
+    params = model.init(jax.random.PRNGKey(4), lstm_carry(B), obs, jnp.zeros((B, 6)))
     p = jax.tree.map(np.asarray, params["params"])
     o = np.asarray(obs)
     q, k, v = o @ p["query"]["kernel"], o @ p["key"]["kernel"], o @ p["value"]["kernel"]
@@ -78,7 +81,7 @@ def test_ssnet_attention_matches_numpy():
     a /= a.sum(-1, keepdims=True)
     x = np.concatenate([(a @ v).reshape(B, -1), np.zeros((B, 6))], -1)
     assert p["lstm"]["kernel"].shape == (5 * n + 6 + 512, 4 * 512)
-    carry, logits, value = model.apply(params, SSNet.initial_carry(B), obs, jnp.zeros((B, 6)))
+    carry, logits, value = model.apply(params, lstm_carry(B), obs, jnp.zeros((B, 6)))
     chex.assert_shape([logits, value], [(B, 6), (B,)])
     z = np.concatenate([x, np.zeros((B, 512))], -1) @ p["lstm"]["kernel"] + p["lstm"]["bias"]
     i, f, g, o = np.split(z, 4, -1)
@@ -124,15 +127,15 @@ def test_update_shapes_and_finite(small):
 
 
 def test_counted_flops_match_xla_cost_analysis():
-    from zson_jax.models import forward_flops
+    from zson_jax.models.ssnet import forward_flops
 
     n, B = 93, 8
     model = SSNet()
-    args = (SSNet.initial_carry(B), jnp.zeros((B, n, 5)), jnp.zeros((B, 6)))
+    args = (lstm_carry(B), jnp.zeros((B, n, 5)), jnp.zeros((B, 6)))
     params = model.init(jax.random.PRNGKey(0), *args)
     cost = jax.jit(model.apply).lower(params, *args).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    assert cost["flops"] == pytest.approx(B * forward_flops(n), rel=0.05)
+    assert cost["flops"] == pytest.approx(B * forward_flops(ModelOptions(num_rows=n)), rel=0.05)
 
 
 def test_a2c_loss_against_numpy():

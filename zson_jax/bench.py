@@ -1,8 +1,10 @@
 """`python -m zson_jax.bench [key=value ...]`: throughput on the real scene bank, one JSON line.
 
-env_sps: random actions through `env.step` (observations built, auto-reset) over num_envs environments.
-train_sps: the full A2C update loop with the paper-size SSNet (rollout, loss, gradient, optimizer).
-flops_per_step: counted from the layer sizes (models.forward_flops), 3 + 2 / rollout_steps forwards per step.
+env_sps: random actions through `env.step` (the model's observations built, auto-reset) over num_envs
+environments.
+train_sps: the full A2C update loop with the paper-size model (`model=`, SSNet by default: rollout, loss,
+gradient, optimizer).
+flops_per_step: counted from the layer sizes (the spec's `flops`), 3 + 2 / rollout_steps forwards per step.
 mfu: against the float32 matrix product measured in the same run (the issue's definition); mfu_bf16 against
 the bfloat16 one (float32 accumulation), the roof of the AMX units that matmul_dtype=bfloat16 uses.
 Compilation and a warm-up call are timed apart from the rates.
@@ -21,16 +23,17 @@ import jax.numpy as jnp
 
 from zson_jax import env as E
 from zson_jax import learning as Lr
+from zson_jax import models
+from zson_jax.actions import NUM_ACTIONS
 from zson_jax.config import TrainConfig, parse_overrides
-from zson_jax.errors import cli
-from zson_jax.models import forward_flops
-from zson_jax.scenes import NUM_ACTIONS, load_bank
-from zson_jax.vocab import parse_split
+from zson_jax.errors import UserError, cli
+from zson_jax.run import Experiment
 
 
 @dataclasses.dataclass
 class BenchConfig:
     split: str = "14_8"
+    model: str = "ssnet"
     num_envs: int = 256
     rollout_steps: int = 20
     updates_per_call: int = 10
@@ -82,7 +85,7 @@ def make_env_loop(ecfg: E.EnvConfig, num_envs: int, num_steps: int):
             return (state, obs, acc + reward.sum()), None
 
         (_, obs, acc), _ = jax.lax.scan(body, (state, obs, jnp.zeros(())), seeds)
-        return acc + obs.sum()
+        return acc + sum(jnp.sum(x) for x in jax.tree.leaves(obs))
 
     return env_loop
 
@@ -90,30 +93,29 @@ def make_env_loop(ecfg: E.EnvConfig, num_envs: int, num_steps: int):
 @cli
 def main(argv) -> int:
     cfg = parse_overrides(BenchConfig, argv)
-    split = parse_split(cfg.split)
-    bank, _ = load_bank()
-    ep = E.make_params(bank, split)
-    ecfg = E.EnvConfig(num_rows=len(split.rows), observe=cfg.observe)
-    N = cfg.num_envs
+    tc = TrainConfig(split=cfg.split, model=cfg.model, num_envs=cfg.num_envs, rollout_steps=cfg.rollout_steps,
+                     updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype, observe=cfg.observe)
+    if not models.get(tc.model).trainable:
+        raise UserError(f"model={cfg.model} has no training step to measure")
+    ex = Experiment(tc)
+    ep, N = ex.env_params, cfg.num_envs
+    ecfg = Lr.model_env(ex.env_cfg, ex.spec)
 
     env_loop = make_env_loop(ecfg, N, cfg.env_steps_per_call)
     _, env_compile, env_dt = timed(env_loop, jax.random.PRNGKey(0), ep, repeats=cfg.repeats)
-    static = Lr.StaticConfig(env=ecfg, num_envs=N, rollout_steps=cfg.rollout_steps,
-                             updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype)
-    init, update, chunk, train, _ = Lr.make_train(static)
     hp = Lr.HParams.make()
-    runner = jax.jit(init)(jax.random.PRNGKey(0), hp, ep)
-    compiled, train_compile, train_dt = timed(chunk, runner, hp, ep, repeats=cfg.repeats)
+    runner = jax.jit(ex.init)(jax.random.PRNGKey(0), hp, ep)
+    compiled, train_compile, train_dt = timed(ex.chunk, runner, hp, ep, repeats=cfg.repeats)
     steps = N * cfg.rollout_steps * cfg.updates_per_call
     # Counted, not from XLA's cost analysis (which counts a scan body once, not once per iteration): per env
     # step the rollout's forward and its backward (2x), and per rollout two forwards more for every env
     # (V of the last state, V of the state a truncated episode ended in).
-    flops_per_step = (3 + 2 / cfg.rollout_steps) * forward_flops(len(split.rows))
+    flops_per_step = (3 + 2 / cfg.rollout_steps) * ex.spec.flops(ex.static.model_options)
     gf = matmul_gflops(cfg.matmul_size, cfg.repeats)
     gf16 = matmul_gflops(cfg.matmul_size, cfg.repeats, jnp.bfloat16)
     train_sps = steps / train_dt
-    out = {"device": jax.devices()[0].device_kind, "num_envs": N, "rollout_steps": cfg.rollout_steps,
-           "matmul_dtype": cfg.matmul_dtype, "observe": "kernel" if E.use_kernel(ecfg) else "xla",
+    out = {"device": jax.devices()[0].device_kind, "model": cfg.model, "num_envs": N, "rollout_steps": cfg.rollout_steps,
+           "matmul_dtype": cfg.matmul_dtype, "observe": ("kernel" if E.use_kernel(ecfg) else "xla") if ecfg.observation is E.rows_observation else "-",
            "env_sps": round(N * cfg.env_steps_per_call / env_dt), "train_sps": round(train_sps),
            "compile_s": round(env_compile + train_compile, 2), "env_compile_s": round(env_compile, 2),
            "train_compile_s": round(train_compile, 2),

@@ -10,13 +10,10 @@ from omegaconf.errors import OmegaConfBaseException
 
 from zson_jax.errors import UserError, closest
 
-MODELS = ("ssnet",)
-
-
 @dataclasses.dataclass
 class TrainConfig:
     split: str = "14_8"  # 18_4, 14_8, normal, or a comma list of unseen target classes
-    model: str = "ssnet"
+    model: str = "ssnet"  # ssnet, zs_baseline, mjolnir (random: evaluate only); see zson_jax/models/
     self_attention: bool = True
     matmul_dtype: str = "bfloat16"  # of the LSTM's product (95% of the FLOPs): bfloat16 with float32 sums, or float32
     observe: str = "auto"  # how observations are built, same bits: kernel (CPU), xla, auto (kernel on 1 CPU device)
@@ -127,7 +124,7 @@ def validate(cfg):
         if hasattr(cfg, k) and getattr(cfg, k) < 0:
             raise UserError(f"{k}={getattr(cfg, k)}: must not be negative")
     if hasattr(cfg, "matmul_dtype"):
-        from zson_jax.models import MATMUL_DTYPES
+        from zson_jax.models.layers import MATMUL_DTYPES
 
         if cfg.matmul_dtype not in MATMUL_DTYPES:
             raise UserError(f"matmul_dtype={cfg.matmul_dtype!r}: must be one of {', '.join(MATMUL_DTYPES)}"
@@ -140,8 +137,12 @@ def validate(cfg):
                             + closest(cfg.observe, OBSERVE_IMPLS))
         if cfg.observe == "kernel":
             use_kernel(EnvConfig(num_rows=1, observe="kernel"))  # builds it now: an error before any output
-    if hasattr(cfg, "model") and cfg.model not in MODELS:
-        raise UserError(f"unknown model {cfg.model!r}: models are {', '.join(MODELS)}" + closest(cfg.model, MODELS))
+    if getattr(cfg, "model", ""):
+        from zson_jax import models
+
+        models.get(cfg.model)  # an unknown name: one line with the valid ones
+        if not getattr(cfg, "self_attention", True) and cfg.model != "ssnet":
+            raise UserError(f"self_attention=false is SSNet's ablation; model={cfg.model} has no self-attention")
     if hasattr(cfg, "split"):
         from zson_jax.vocab import parse_split
 

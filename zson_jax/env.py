@@ -1,9 +1,12 @@
 """The navigation environment as pure functions over the scene bank (gymnax style).
 
-`reset` draws a training episode, `step` applies an action with same-step auto-reset by select, and
-`observe` builds the SSNet input: the detection rows of the split's vocabulary (unseen classes removed)
-with the cosine similarity of each row's class to the target as a 5th column. The previous action's
-probabilities, the other part of SSNet's input, belong to the agent and live in the rollout carry.
+`reset` draws a training episode, `step` applies an action with same-step auto-reset by select. What the agent
+sees and which partial reward it earns are functions that the EnvConfig carries (NAVIX's `observation_fn`), so
+that one environment serves every model (models/: each spec names its own): `rows_observation` builds the
+SSNet input, the detection rows of the split's vocabulary (unseen classes removed) with the cosine similarity
+of each row's class to the target as a 5th column; `semantic_reward` is the paper's partial reward. Tables
+that only one model's functions read live in `EnvParams.extra`. The previous action's probabilities, the
+other part of the models' input, belong to the agent and live in the rollout carry.
 
 Training episodes (SPEC section 5; our choices where it is silent): a room type uniformly; a training scene
 of that room uniformly among those with at least one seen target that can be found; a target uniformly among
@@ -15,6 +18,7 @@ target (L = 1) are kept, as in the released code.
 from __future__ import annotations
 
 import dataclasses
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +28,8 @@ from flax import struct
 from zson_jax import kernels
 from zson_jax.embeddings import cosine_matrix
 from zson_jax.errors import UserError
-from zson_jax.scenes import DONE, NUM_ROT, SceneBank, pose_index
+from zson_jax.actions import DONE
+from zson_jax.scenes import NUM_ROT, SceneBank, pose_index
 from zson_jax.vocab import ROOM_TYPES, TARGETS, Split
 
 OBSERVE_IMPLS = ("auto", "kernel", "xla")
@@ -34,12 +39,15 @@ SUCCESS_REWARD = 5.0
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    """Static settings: they fix shapes or code paths."""
+    """Static settings: they fix shapes or code paths. `observation` and `partial` default to SSNet's
+    (`rows_observation`, `semantic_reward`, defined below; None stands for them)."""
 
     num_rows: int  # detection rows after unseen removal (97, 93, 101, ...)
     max_steps: int = 30  # training episode limit
     partial_reward: bool = True
     observe: str = "auto"  # "kernel" (CPU, kernels.py), "xla", or "auto": the kernel where it is available
+    observation: Callable | None = None  # (cfg, params, pose, target) -> what the agent sees (one environment)
+    partial: Callable | None = None  # (params, state, next_pose) -> (gain, reward if gain, state after a gain)
 
 
 @struct.dataclass
@@ -59,6 +67,7 @@ class EnvParams:
     room_num_scenes: jax.Array  # (4,)
     slot_ok: jax.Array  # (S, 6) bool: slot is a seen target whose success is reachable
     partial_reward_scale: jax.Array  # () float, traced so that sweeps can vary it
+    extra: dict = struct.field(default_factory=dict)  # per-split tables of one model (ModelSpec.tables)
 
 
 @struct.dataclass
@@ -71,10 +80,13 @@ class EnvState:
     max_steps: jax.Array
     cs_max: jax.Array
     L: jax.Array  # shortest path from the start pose (poses, Done included)
+    rewarded: jax.Array  # uint32 bitmask of the target's parent classes already rewarded (hierarchical reward)
 
 
-def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_path=None, train=True) -> EnvParams:
-    """Device arrays for a split. `train=False` gives the same params with the slot mask of the test scenes."""
+def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_path=None, train=True,
+                tables=None) -> EnvParams:
+    """Device arrays for a split. `train=False` gives the same params with the slot mask of the test scenes.
+    `tables(bank, split, glove_path)`: a model's own per-split arrays (ModelSpec.tables), kept in `extra`."""
     cos = cosine_matrix(glove_path)[list(split.rows)]
     row_of_vocab = -np.ones(102, np.int32)
     row_of_vocab[list(split.rows)] = np.arange(len(split.rows))
@@ -120,7 +132,8 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
                      obs_template=dev(obs_template),
                      cs_max=dev(cs_max), room_scenes=dev(room_scenes[:, :counts.max()]),
                      room_num_scenes=dev(counts), slot_ok=dev(slot_ok),
-                     partial_reward_scale=jnp.asarray(partial_reward_scale, jnp.float32))
+                     partial_reward_scale=jnp.asarray(partial_reward_scale, jnp.float32),
+                     extra=jax.tree.map(jnp.asarray, tables(bank, split, glove_path)) if tables else {})
 
 
 def use_kernel(cfg: EnvConfig) -> bool:
@@ -151,9 +164,26 @@ def observe(params: EnvParams, pose, target, kernel: bool = False):
     return jnp.concatenate([det, params.cos_t[target][:, None]], -1)
 
 
+def rows_observation(cfg: EnvConfig, params: EnvParams, pose, target):
+    """SSNet's (and MJOLNIR-o's) input: `observe` through the kernel where the config allows it."""
+    return observe(params, pose, target, use_kernel(cfg))
+
+
 def visible_cs_max(params: EnvParams, pose, target):
     """The largest cosine similarity to the target among the visible vocabulary rows (0 if none)."""
     return params.cs_max[pose, target]
+
+
+def semantic_reward(params: EnvParams, state: EnvState, nxt):
+    """Algorithm 1's partial reward: a visible row whose CS to the target beats the episode's CS_max gives
+    scale * CS and raises CS_max. Returns (gain, reward where gain, the state after a gain)."""
+    cs = visible_cs_max(params, nxt, state.target)
+    gain = cs > state.cs_max
+    return gain, params.partial_reward_scale * cs, state.replace(cs_max=jnp.where(gain, cs, state.cs_max))
+
+
+def _observation(cfg: EnvConfig):
+    return cfg.observation or rows_observation
 
 
 def target_visible(params: EnvParams, pose, target):
@@ -164,7 +194,7 @@ def start_state(params: EnvParams, scene, slot, pos, rot, max_steps):
     pose = params.bank.pose_offset[scene] + pose_index(pos, rot, 0)
     return EnvState(pose=pose, scene=scene, slot=slot, target=params.bank.target_id[scene, slot],
                     t=jnp.zeros((), jnp.int32), max_steps=jnp.asarray(max_steps, jnp.int32),
-                    cs_max=jnp.zeros((), jnp.float32), L=params.bank.L[pose, slot])
+                    cs_max=jnp.zeros((), jnp.float32), L=params.bank.L[pose, slot], rewarded=jnp.zeros((), jnp.uint32))
 
 
 def uniform_index(word, n):
@@ -222,7 +252,7 @@ def reset_from_words(cfg: EnvConfig, params: EnvParams, w):
     slot = jnp.argmax(ok & (jnp.cumsum(ok) == nth + 1))
     pos = uniform_index(w[3], params.bank.num_positions[scene])
     state = start_state(params, scene, slot, pos, rot, cfg.max_steps)
-    return state, observe(params, state.pose, state.target, use_kernel(cfg))
+    return state, _observation(cfg)(cfg, params, state.pose, state.target)
 
 
 def transition(cfg: EnvConfig, params: EnvParams, state: EnvState, action):
@@ -230,12 +260,11 @@ def transition(cfg: EnvConfig, params: EnvParams, state: EnvState, action):
     nxt = params.bank.next_pose[state.pose, action]
     is_done = action == DONE
     success = is_done & target_visible(params, state.pose, state.target)
-    cs = visible_cs_max(params, nxt, state.target)
-    better = (cs > state.cs_max) & cfg.partial_reward
-    reward = jnp.where(is_done, jnp.where(success, SUCCESS_REWARD, 0.0),
-                       jnp.where(better, params.partial_reward_scale * cs, STEP_PENALTY))
+    gain, value, after = (cfg.partial or semantic_reward)(params, state, nxt)
+    gain = gain & cfg.partial_reward
+    reward = jnp.where(is_done, jnp.where(success, SUCCESS_REWARD, 0.0), jnp.where(gain, value, STEP_PENALTY))
     t = state.t + 1
-    new = state.replace(pose=nxt, t=t, cs_max=jnp.where(better, cs, state.cs_max))
+    new = jax.tree.map(lambda a, b: jnp.where(gain, a, b), after, state).replace(pose=nxt, t=t)
     truncated = ~is_done & (t >= state.max_steps)
     return new, reward.astype(jnp.float32), is_done, truncated, success
 
@@ -249,10 +278,10 @@ def step(cfg: EnvConfig, params: EnvParams, state: EnvState, action, words, term
     done = terminated | truncated
     fresh, _ = reset_from_words(cfg, params, words)
     state_out = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, new)
-    kernel = use_kernel(cfg)
-    obs = observe(params, state_out.pose, state_out.target, kernel)
+    obs_fn = _observation(cfg)
+    obs = obs_fn(cfg, params, state_out.pose, state_out.target)
     info = {"terminated": terminated, "truncated": truncated, "success": success, "length": new.t,
             "L": new.L, "spl": jnp.where(success, new.L / jnp.maximum(new.L, new.t), 0.0)}
     if terminal_obs:
-        info["terminal_obs"] = observe(params, new.pose, new.target, kernel)
+        info["terminal_obs"] = obs_fn(cfg, params, new.pose, new.target)
     return state_out, obs, reward, done, info

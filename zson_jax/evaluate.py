@@ -1,10 +1,10 @@
-"""Evaluation on the 40 test scenes (SPEC section 5): `python -m zson_jax.evaluate run_dir=DIR [...]`.
+"""`python -m zson_jax.evaluate run_dir=DIR [checkpoint=STEP] [episodes_per_room=N] [seed=S]`: evaluate a
+trained run on the 40 test scenes; `python -m zson_jax.evaluate model=random split=SPLIT [out_dir=DIR]`: the
+same for a model without parameters, no run directory needed.
 
-The episode list is drawn from a fixed seed (default 0) with numpy, saved beside the results, and identical
-for every model: per class group (unseen, seen) and room type, `episodes_per_room` episodes, each a test
-scene drawn uniformly among those where some target of the group can be found, a target uniformly among
-those, a start position and rotation uniformly, horizon 0. At most 100 actions (200 in living rooms);
-actions are sampled from the policy, as in the paper.
+A run's own evaluation (its latest checkpoint, its eval_episodes_per_room and eval_seed) writes eval.json and
+episodes.json, as training does; any other setting writes files of its own, named after what differs
+(eval_checkpoint=400,seed=3.json and episodes_seed=3.json), so that no evaluation overwrites another's result.
 """
 
 from __future__ import annotations
@@ -15,163 +15,74 @@ import sys
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
-from zson_jax import env as E
+from zson_jax import evaluation as EV
+from zson_jax import models
+from zson_jax.config import TrainConfig, from_saved, parse_overrides
 from zson_jax.errors import UserError, cli
-from zson_jax.models import SSNet
-from zson_jax.scenes import NUM_ACTIONS, NUM_ROT, SceneBank, pose_index
-from zson_jax.vocab import ROOM_TYPES, TARGETS, Split
-
-GROUPS = ("unseen", "seen")
-MAX_STEPS = {"Kitchen": 100, "LivingRoom": 200, "Bedroom": 100, "Bathroom": 100}
-
-# The paper's Table 1 (SR / SPL, percent): unseen L>=1, unseen L>=5, seen L>=1, seen L>=5.
-PAPER = {
-    "18_4": {"Random": (10.8, 2.1, 0.9, 0.3, 9.5, 3.3, 1.0, 0.4), "SSNet": (28.6, 9.0, 12.5, 5.6, 59.0, 19.7, 38.6, 18.3)},
-    "14_8": {"Random": (8.2, 3.5, 0.5, 0.1, 8.9, 3.0, 0.5, 0.3), "SSNet": (21.5, 7.0, 13.0, 6.7, 59.3, 24.5, 35.2, 19.3)},
-    "normal": {"SSNet": (None, None, None, None, 63.7, 22.8, 42.9, 21.3)},
-}
-
-
-def make_episodes(bank: SceneBank, split: Split, episodes_per_room: int = 250, seed: int = 0) -> dict:
-    rng = np.random.default_rng(seed)
-    rows = []
-    target_id, target_ok = np.asarray(bank.target_id), np.asarray(bank.target_ok)
-    for g, group in enumerate(GROUPS):
-        for r, room in enumerate(ROOM_TYPES):
-            names = split.group(group, room)
-            if not names:
-                continue
-            ok = np.isin(target_id, [TARGETS.index(t) for t in names]) & target_ok
-            scenes = np.flatnonzero(ok.any(1) & ~np.asarray(bank.is_train) & (np.asarray(bank.room) == r))
-            for _ in range(episodes_per_room):
-                s = rng.choice(scenes)
-                slot = rng.choice(np.flatnonzero(ok[s]))
-                pos = rng.integers(bank.num_positions[s])
-                rot = rng.integers(NUM_ROT)
-                rows.append((g, r, s, slot, pos, rot, MAX_STEPS[room]))
-    a = np.array(rows, np.int32).reshape(-1, 7)
-    ep = {k: a[:, i] for i, k in enumerate(("group", "room", "scene", "slot", "pos", "rot", "max_steps"))}
-    pose = np.asarray(bank.pose_offset)[ep["scene"]] + pose_index(ep["pos"], ep["rot"], 0)
-    ep["L"] = np.asarray(bank.L)[pose, ep["slot"]]
-    return ep
-
-
-def make_evaluator(self_attention: bool, env_cfg: E.EnvConfig, random_policy: bool = False,
-                   matmul_dtype: str = "float32"):
-    """A jitted function (params, env_params, episodes, key) -> per-episode success and length."""
-    model = SSNet(self_attention=self_attention, matmul_dtype=matmul_dtype)
-    T = max(MAX_STEPS.values())
-    kernel = E.use_kernel(env_cfg)
-
-    def run(params, env_params, episodes, key):
-        n = episodes["scene"].shape[0]
-        state = jax.vmap(E.start_state, in_axes=(None, 0, 0, 0, 0, 0))(
-            env_params, episodes["scene"], episodes["slot"], episodes["pos"], episodes["rot"], episodes["max_steps"])
-        carry = SSNet.initial_carry(n)
-
-        def body(c, _):
-            state, carry, probs, active, success, length, key = c
-            key, k = jax.random.split(key)
-            obs = jax.vmap(E.observe, in_axes=(None, 0, 0, None))(env_params, state.pose, state.target, kernel)
-            if random_policy:
-                logits = jnp.zeros((n, NUM_ACTIONS))
-            else:
-                carry, logits, _ = model.apply(params, carry, obs, probs)
-            action = jax.random.categorical(k, logits)
-            new, _, term, trunc, succ = jax.vmap(E.transition, in_axes=(None, None, 0, 0))(
-                env_cfg, env_params, state, action)
-            state = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
-            success = success | (active & succ)
-            length = length + active
-            active = active & ~(term | trunc)
-            return (state, carry, jax.nn.softmax(logits), active, success, length, key), None
-
-        init = (state, carry, jnp.zeros((n, NUM_ACTIONS)), jnp.ones(n, bool), jnp.zeros(n, bool),
-                jnp.zeros(n, jnp.int32), key)
-        (_, _, _, _, success, length, _), _ = jax.lax.scan(body, init, None, length=T)
-        return success, length
-
-    return jax.jit(run)
-
-
-def metrics(episodes: dict, success: np.ndarray, length: np.ndarray, split: Split) -> dict:
-    out = {"split": split.name, "unseen_classes": list(split.unseen)}
-    S = np.asarray(success, float)
-    L = episodes["L"].astype(float)
-    spl = S * L / np.maximum(L, np.asarray(length, float))
-    for g, group in enumerate(GROUPS):
-        m = episodes["group"] == g
-        if not m.any():
-            out[group] = None
-            continue
-        res = {}
-        for key, sel in (("L>=1", m), ("L>=5", m & (L >= 5))):
-            res[key] = {"SR": round(100 * S[sel].mean(), 2) if sel.any() else None,
-                        "SPL": round(100 * spl[sel].mean(), 2) if sel.any() else None, "episodes": int(sel.sum())}
-        res["by_room"] = {room: {"SR": round(100 * S[m & (episodes["room"] == r)].mean(), 2),
-                                 "SPL": round(100 * spl[m & (episodes["room"] == r)].mean(), 2)}
-                          for r, room in enumerate(ROOM_TYPES) if (m & (episodes["room"] == r)).any()}
-        out[group] = res
-    return out
-
-
-def _cells(res):
-    vals = []
-    for group in GROUPS:
-        for key in ("L>=1", "L>=5"):
-            r = res.get(group) and res[group][key]
-            vals.append(f"{r['SR']:.1f} / {r['SPL']:.1f}" if r and r["SR"] is not None else "-")
-    return vals
-
-
-def table(rows: dict, split_name: str) -> str:
-    """Rows {label: eval dict}, laid out like the paper's Table 1 with the paper's rows beside them."""
-    head = "| model | unseen L>=1 | unseen L>=5 | seen L>=1 | seen L>=5 |\n|---|---|---|---|---|"
-    lines = [head]
-    for label, res in rows.items():
-        lines.append(f"| {label} | " + " | ".join(_cells(res)) + " |")
-    for label, v in PAPER.get(split_name, {}).items():
-        cells = [f"{v[i]} / {v[i + 1]}" if v[i] is not None else "-" for i in range(0, 8, 2)]
-        lines.append(f"| {label} (paper) | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def evaluate(params, self_attention, env_cfg, env_params, episodes, seed=0, random_policy=False,
-             matmul_dtype="float32"):
-    fn = make_evaluator(self_attention, env_cfg, random_policy, matmul_dtype)
-    ep = {k: jnp.asarray(v) for k, v in episodes.items()}
-    success, length = fn(params, env_params, ep, jax.random.key(seed))
-    return np.asarray(success), np.asarray(length)
-
-
-def save_episodes(path: Path, episodes: dict):
-    path.write_text(json.dumps({k: v.tolist() for k, v in episodes.items()}))
+from zson_jax.run import Checkpoints, Experiment, atomic_write
 
 
 @dataclasses.dataclass
 class EvalConfig:
     run_dir: str = ""
+    model: str = ""  # without run_dir: a model without parameters (random)
+    split: str = "14_8"  # without run_dir: the split whose classes are evaluated
+    out_dir: str = ""  # without run_dir: where eval.json goes (default runs/eval_MODEL_SPLIT)
     checkpoint: int = -1  # a checkpoint step; -1: the latest
-    episodes_per_room: int = 250
-    seed: int = 0  # fixes the episode list and the sampled actions
+    episodes_per_room: int = 0  # 0: the run's eval_episodes_per_room (250 without a run)
+    seed: int = -1  # fixes the episode list and the sampled actions; -1: the run's eval_seed (0 without a run)
+
+
+def suffix(settings: dict) -> str:
+    """'' for a run's own evaluation, else '_key=value,...' of the settings that differ from it."""
+    return "_" + ",".join(f"{k}={v}" for k, v in settings.items()) if settings else ""
+
+
+def evaluate_untrained(ecfg: EvalConfig) -> int:
+    spec = models.get(ecfg.model)
+    if spec.trainable:
+        raise UserError(f"model={ecfg.model} is trained: pass run_dir=DIR of a run made with "
+                        f"`python -m zson_jax.train model={ecfg.model} ...`")
+    if ecfg.checkpoint >= 0:
+        raise UserError(f"model={ecfg.model} has no checkpoints")
+    per_room = ecfg.episodes_per_room or TrainConfig.eval_episodes_per_room
+    seed = max(ecfg.seed, 0)
+    ex = Experiment(TrainConfig(split=ecfg.split, model=ecfg.model))
+    out = Path(ecfg.out_dir or f"runs/eval_{ecfg.model}_{ex.split.name}")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"out_dir {out} is not writable: {e.strerror}")
+    episodes = ex.episodes(per_room, seed)
+    res = ex.evaluate({}, episodes, seed=seed)
+    res.update(episodes_per_room=per_room, seed=seed)
+    tag = suffix({k: v for k, v in (("episodes_per_room", per_room), ("seed", seed))
+                  if v != {"episodes_per_room": TrainConfig.eval_episodes_per_room, "seed": 0}[k]})
+    EV.save_episodes(out / f"episodes{tag}.json", episodes)
+    atomic_write(out / f"eval{tag}.json", json.dumps(res, indent=1))
+    print(EV.table({f"{spec.label} ({per_room} episodes per room and group)": res}, ex.split.name,
+                   paper=(spec.label,)))
+    print(f"wrote {out / f'eval{tag}.json'}", file=sys.stderr)
+    return 0
 
 
 @cli
 def main(argv) -> int:
-    from zson_jax.config import TrainConfig, from_saved, parse_overrides
-    from zson_jax.train import Checkpoints, Experiment, atomic_write
-
     ecfg = parse_overrides(EvalConfig, argv)
+    if not ecfg.run_dir:
+        if not ecfg.model:
+            raise UserError("pass run_dir=DIR (a training run), or model=random split=SPLIT")
+        return evaluate_untrained(ecfg)
     run_dir = Path(ecfg.run_dir)
-    if not ecfg.run_dir or not (run_dir / "config.json").exists():
+    if not (run_dir / "config.json").exists():
         raise UserError(f"run_dir={ecfg.run_dir!r} is not a run directory (no config.json)")
     try:
         cfg = TrainConfig(**from_saved(json.loads((run_dir / "config.json").read_text())))
     except (TypeError, ValueError) as e:
         raise UserError(f"{run_dir / 'config.json'} is not a zson_jax training config: {e}")
+    if ecfg.model and ecfg.model != cfg.model:
+        raise UserError(f"model={ecfg.model} but {run_dir} holds a model={cfg.model} run (leave model= out)")
     ex = Experiment(cfg)
     ckpt = Checkpoints(run_dir / "checkpoints")
     steps = ckpt.mngr.all_steps()
@@ -182,12 +93,19 @@ def main(argv) -> int:
     runner = jax.jit(ex.init)(jax.random.PRNGKey(cfg.seed), ex.hp, ex.env_params)
     step, runner, _ = ckpt.restore(runner, {"updates": 0, "episodes": 0, "env_steps": 0},
                                    ecfg.checkpoint if ecfg.checkpoint >= 0 else None)
-    episodes = ex.episodes(ecfg.episodes_per_room, ecfg.seed)
-    save_episodes(run_dir / "episodes.json", episodes)
-    res = ex.evaluate(runner.params, episodes, seed=ecfg.seed)
+    per_room = ecfg.episodes_per_room or cfg.eval_episodes_per_room
+    seed = cfg.eval_seed if ecfg.seed < 0 else ecfg.seed
+    differs = {"checkpoint": step if step != max(steps) else None,
+               "episodes_per_room": per_room if per_room != cfg.eval_episodes_per_room else None,
+               "seed": seed if seed != cfg.eval_seed else None}
+    tag = suffix({k: v for k, v in differs.items() if v is not None})
+    episodes = ex.episodes(per_room, seed)
+    EV.save_episodes(run_dir / f"episodes{tag}.json", episodes)
+    res = ex.evaluate(runner.params, episodes, seed=seed)
     res["checkpoint"] = int(step)
-    atomic_write(run_dir / "eval.json", json.dumps(res, indent=1))
-    print(table({f"{cfg.model} (checkpoint {step})": res}, ex.split.name))
+    atomic_write(run_dir / f"eval{tag}.json", json.dumps(res, indent=1))
+    print(EV.table({f"{ex.spec.label} (checkpoint {step})": res}, ex.split.name, paper=("Random", ex.spec.label)))
+    print(f"wrote {run_dir / f'eval{tag}.json'}", file=sys.stderr)
     return 0
 
 

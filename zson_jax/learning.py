@@ -1,6 +1,8 @@
-"""Synchronous A2C for SSNet, PureJaxRL style: `make_train(static)` gives pure functions of a PRNG key and
-traced hyperparameters; one update = a T-step rollout of N vmapped environments, GAE, the loss and its
-gradient, the optimizer; `chunk` scans many updates per host call and reduces their metrics in the scan.
+"""Synchronous A2C for any registered model (models/), PureJaxRL style: `make_train(static)` gives pure
+functions of a PRNG key and traced hyperparameters; one update = a T-step rollout of N vmapped environments,
+GAE, the loss and its gradient, the optimizer; `chunk` scans many updates per host call and reduces their
+metrics in the scan. A model with dropout (ZS-Baseline) drops in the differentiated rollout; the bootstrap
+values V(s_T) are taken without it.
 
 Loss (SAVN / SSNet A3C, on batch means): policy -log pi(a) * A, value value_coef * 0.5 (R - V)^2,
 minus entropy_coef * entropy. A is GAE(gamma, tau); it bootstraps from V(s_T) where an episode was cut by
@@ -17,8 +19,8 @@ import optax
 from flax import struct
 
 from zson_jax import env as E
-from zson_jax.models import SSNet
-from zson_jax.scenes import NUM_ACTIONS
+from zson_jax import models
+from zson_jax.actions import NUM_ACTIONS
 
 METRIC_KEYS = ("episodes", "successes", "spl", "length", "steps", "reward", "loss", "policy_loss", "value_loss",
                "entropy", "grad_norm", "updates")
@@ -29,12 +31,22 @@ class StaticConfig:
     """Everything that fixes shapes or code paths (a change recompiles)."""
 
     env: E.EnvConfig
+    model: str = "ssnet"  # a name of the models registry
     num_envs: int = 256
     rollout_steps: int = 20
     self_attention: bool = True
     matmul_dtype: str = "float32"  # the library default is the exact one; the command line defaults to bfloat16
     max_grad_norm: float = 100.0
     updates_per_call: int = 10
+
+    @property
+    def spec(self) -> models.ModelSpec:
+        return models.get(self.model)
+
+    @property
+    def model_options(self) -> models.ModelOptions:
+        return models.ModelOptions(num_rows=self.env.num_rows, self_attention=self.self_attention,
+                                   matmul_dtype=self.matmul_dtype)
 
 
 @struct.dataclass
@@ -59,9 +71,9 @@ class Runner:
     params: dict
     opt_state: optax.OptState
     env_state: E.EnvState
-    obs: jax.Array  # (N, n, 5) current observation
+    obs: jax.Array  # the current observation, batched over N (the model's observation function: SSNet (N, n, 5))
     first: jax.Array  # (N,) the current observation starts an episode
-    carry: tuple  # LSTM (c, h), before the reset for `first`
+    carry: tuple  # the model's recurrent state (LSTM (c, h)), before the reset for `first`
     prev_probs: jax.Array  # (N, 6)
     key: jax.Array
     updates: jax.Array
@@ -107,23 +119,28 @@ def a2c_loss(logits, values, actions, adv, returns, value_coef, entropy_coef):
 
 
 def make_train(static: StaticConfig):
-    model = SSNet(self_attention=static.self_attention, matmul_dtype=static.matmul_dtype)
+    spec = static.spec
+    if not spec.trainable:
+        raise ValueError(f"model {spec.name!r} has no parameters to train")
+    model = spec.build(static.model_options)
     tx = optimizer(static.max_grad_norm)
     N, T = static.num_envs, static.rollout_steps
-    ecfg = static.env
+    ecfg = model_env(static.env, spec)
     if T > ecfg.max_steps:  # the truncation buffer of the rollout holds one episode end per environment
         raise ValueError(f"rollout_steps={T} exceeds the episode limit max_steps={ecfg.max_steps}")
 
-    def policy(params, carry, obs, first, prev_probs):
+    def policy(params, carry, obs, first, prev_probs, ctx, prepared, dropout_key=None):
         carry, prev_probs = reset_where(first, (carry, prev_probs))
-        carry, logits, value = model.apply(params, carry, obs, prev_probs)
+        train = dropout_key is not None
+        carry, logits, value = model.apply(params, carry, obs, prev_probs, ctx, prepared, train,
+                                           rngs={"dropout": dropout_key} if train else None)
         return carry, logits, value, prev_probs
 
     def init(key, hp: HParams, env_params: E.EnvParams) -> Runner:
         k_init, k_env, key = jax.random.split(key, 3)
-        carry = SSNet.initial_carry(N)
+        carry = spec.initial_carry(N)
         env_state, obs = jax.vmap(E.reset, in_axes=(None, None, 0))(ecfg, env_params, jax.random.split(k_env, N))
-        params = model.init(k_init, carry, obs, jnp.zeros((N, NUM_ACTIONS)))
+        params = model.init(k_init, carry, obs, jnp.zeros((N, NUM_ACTIONS)), env_params.extra)
         return Runner(params=params, opt_state=tx.init(params), env_state=env_state, obs=obs,
                       first=jnp.ones(N, bool), carry=carry, prev_probs=jnp.zeros((N, NUM_ACTIONS)), key=key,
                       updates=jnp.zeros((), jnp.int32))
@@ -135,11 +152,15 @@ def make_train(static: StaticConfig):
         def rollout_loss(params):
             """The rollout itself is differentiated: its forward pass serves the loss (no second pass).
             Gradients flow through the LSTM carry over the T steps, from the rollout's initial carry."""
+            ctx = env_params.extra
+            prepared = model.apply(params, ctx, method="prepare")  # once per update, not per step
 
             def env_step(c, _):
                 r, acc, tb = c
                 key, k_act, k_env = jax.random.split(r.key, 3)
-                carry, logits, value, pp = policy(params, r.carry, r.obs, r.first, r.prev_probs)
+                k_drop = jax.random.fold_in(k_act, 1) if spec.dropout else None
+                carry, logits, value, pp = policy(params, r.carry, r.obs, r.first, r.prev_probs, ctx, prepared,
+                                                  k_drop)
                 action = jax.random.categorical(k_act, sg(logits))
                 probs = jax.nn.softmax(sg(logits))
                 env_state, obs, reward, done, info = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0, None))(
@@ -162,9 +183,9 @@ def make_train(static: StaticConfig):
             tb0 = (runner.carry, runner.obs, runner.prev_probs)  # placeholders of the right shapes
             (r, acc, tb), tr = jax.lax.scan(env_step, (runner, acc0, tb0), None, length=T)
             r = r.replace(carry=sg(r.carry))
-            _, _, last_value, _ = policy(sg(params), r.carry, r.obs, r.first, r.prev_probs)
+            _, _, last_value, _ = policy(sg(params), r.carry, r.obs, r.first, r.prev_probs, ctx, sg(prepared))
             # One truncation per environment at most: T <= max_steps (checked in make_train).
-            _, _, v_term = model.apply(sg(params), *tb)
+            _, _, v_term = model.apply(sg(params), *tb, ctx, sg(prepared))
             values = tr["value"]
             following = jnp.concatenate([sg(values[1:]), last_value[None]])
             next_values = jnp.where(tr["truncated"], v_term[None], jnp.where(tr["terminated"], 0.0, following))
@@ -197,6 +218,11 @@ def make_train(static: StaticConfig):
         return chunk(runner, hp, env_params, num_updates)
 
     return init, update, chunk, train, model
+
+
+def model_env(env_cfg: E.EnvConfig, spec: models.ModelSpec) -> E.EnvConfig:
+    """The environment config with the model's observation function and partial reward."""
+    return dataclasses.replace(env_cfg, observation=spec.observation, partial=spec.partial_reward)
 
 
 def shard_runner(runner: Runner, mesh) -> Runner:

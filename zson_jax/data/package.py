@@ -3,7 +3,8 @@
 RAW_DIR defaults to ../shared/data (relative to the repository root). Writes, byte-reproducibly:
 - zson_jax/data/ithor_scenes.json.gz: per floorplan, the object boxes and states that the compiler needs,
   and both reachable-position sets (grid units);
-- zson_jax/data/glove_thorv1_300.txt and objects_101.txt: copied unchanged.
+- zson_jax/data/glove_thorv1_300.txt, objects_101.txt, mjolnir_adjacency_101.tsv (MJOLNIR-o's object graph)
+  and mjolnir_c2p_prob.json (its hierarchical reward's child-to-parent probabilities): copied unchanged.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ from zson_jax.vocab import ALL_SCENES
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_RAW = HERE.parent.parent.parent / "shared" / "data"
-COPIED = {"semantics/glove_thorv1_300.txt": "glove_thorv1_300.txt", "semantics/objects_101.txt": "objects_101.txt"}
+COPIED = {f"semantics/{name}": name for name in ("glove_thorv1_300.txt", "objects_101.txt",
+                                                 "mjolnir_adjacency_101.tsv", "mjolnir_c2p_prob.json")}
 
 
 def regenerate(raw_dir: Path, out_dir: Path = HERE) -> list[Path]:

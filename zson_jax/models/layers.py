@@ -1,4 +1,5 @@
-"""SSNet (SPEC section 6): single-head self-attention over the n x 5 input, then LSTM 512 actor-critic."""
+"""Building blocks the models share: the mixed-precision product, the self-attention, the LSTM cell, the
+released code's initialisers and actor-critic heads."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from zson_jax.scenes import NUM_ACTIONS
+from zson_jax.actions import NUM_ACTIONS
 
 HIDDEN = 512
 MATMUL_DTYPES = ("float32", "bfloat16")
@@ -57,6 +58,11 @@ def norm_col_init(std):
         w = jax.random.normal(key, shape, dtype)
         return w * std / jnp.sqrt(jnp.sum(w ** 2, axis=0, keepdims=True))
     return init
+
+
+def xavier_uniform(gain=1.0):
+    """SAVN's weights_init for Linear and Conv layers: U(-b, b), b = gain * sqrt(6 / (fan_in + fan_out))."""
+    return nn.initializers.variance_scaling(gain ** 2, "fan_avg", "uniform")
 
 
 def _attention_weights(q, k):
@@ -111,39 +117,27 @@ class LSTMCell(nn.Module):
         return (c, h), h
 
 
-class SSNet(nn.Module):
-    self_attention: bool = True
-    hidden: int = HIDDEN
-    matmul_dtype: str = "float32"  # of the LSTM's product, 95% of the FLOPs (see bf16_matmul)
-
-    @nn.compact
-    def __call__(self, carry, obs, prev_probs):
-        """carry: LSTM (c, h) each (B, hidden); obs (B, n, 5); prev_probs (B, 6).
-        Returns (carry, logits (B, 6), value (B,))."""
-        if self.self_attention:
-            # As released: Q, K, V = Linear(5, 5, no bias); softmax(Q K^T) V, no scaling, residual or norm.
-            q = nn.Dense(5, use_bias=False, name="query")(obs)
-            k = nn.Dense(5, use_bias=False, name="key")(obs)
-            v = nn.Dense(5, use_bias=False, name="value")(obs)
-            x = attend(q, k, v)
-        else:
-            x = obs
-        x = jnp.concatenate([x.reshape(x.shape[0], -1), prev_probs], -1)
-        carry, h = LSTMCell(self.hidden, self.matmul_dtype, name="lstm")(carry, x)
-        logits = nn.Dense(NUM_ACTIONS, kernel_init=norm_col_init(0.01), bias_init=nn.initializers.zeros,
-                          name="actor")(h)
-        value = nn.Dense(1, kernel_init=norm_col_init(1.0), bias_init=nn.initializers.zeros, name="critic")(h)[:, 0]
-        return carry, logits, value
-
-    @staticmethod
-    def initial_carry(batch: int, hidden: int = HIDDEN):
-        z = jnp.zeros((batch, hidden), jnp.float32)
-        return (z, z)
+def matmul(x, w, matmul_dtype: str):
+    """x @ w over the last axis of x, in the model's matmul precision (see bf16_matmul)."""
+    if matmul_dtype != "bfloat16":
+        return x @ w
+    return bf16_matmul(x.reshape(-1, x.shape[-1]), w).reshape(x.shape[:-1] + (w.shape[-1],))
 
 
-def forward_flops(n: int, self_attention: bool = True, hidden: int = HIDDEN) -> int:
-    """Multiply-adds x 2 of one SSNet forward step for one environment (n input rows)."""
-    att = (3 * n * 5 * 5 + 2 * n * n * 5) * 2 if self_attention else 0
-    lstm = (5 * n + NUM_ACTIONS + hidden) * 4 * hidden * 2
-    heads = hidden * (NUM_ACTIONS + 1) * 2
-    return att + lstm + heads
+def actor_critic(h):
+    """The released heads on the LSTM output, created in the calling compact module as `actor` and `critic`:
+    Linear(hidden -> 6) and Linear(hidden -> 1) with SAVN's norm_col_init (0.01, 1.0) and zero biases."""
+    logits = nn.Dense(NUM_ACTIONS, kernel_init=norm_col_init(0.01), bias_init=nn.initializers.zeros, name="actor")(h)
+    value = nn.Dense(1, kernel_init=norm_col_init(1.0), bias_init=nn.initializers.zeros, name="critic")(h)[:, 0]
+    return logits, value
+
+
+def lstm_carry(batch: int, hidden: int = HIDDEN):
+    """The zero (c, h) state of an LSTM 512 at an episode start."""
+    z = jnp.zeros((batch, hidden), jnp.float32)
+    return (z, z)
+
+
+def lstm_flops(inputs: int, hidden: int = HIDDEN) -> int:
+    """Multiply-adds x 2 of one LSTMCell step over `inputs` features plus the actor-critic heads."""
+    return (inputs + hidden) * 4 * hidden * 2 + hidden * (NUM_ACTIONS + 1) * 2

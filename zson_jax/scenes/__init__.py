@@ -8,12 +8,11 @@ shortest-path length L to the success poses of each target of its room type.
 All scenes' poses are packed back to back along one pose axis (`pose_offset`, `num_poses` give each
 scene's slice), so no padding is spent on small rooms and `next_pose` holds global pose indices.
 
-CLI: `python -m zson_jax.scenes summary|visible|show ...` (see `main`).
+CLI: `python -m zson_jax.scenes summary|visible|show ...` (`zson_jax/scenes/__main__.py`).
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
@@ -25,14 +24,12 @@ import numpy as np
 from flax import struct
 
 from zson_jax import geometry as geo
-from zson_jax.errors import UserError, cli, closest
+from zson_jax.actions import NUM_ACTIONS
+from zson_jax.errors import UserError, closest
 from zson_jax.ithor import GRID, RawScene, package_path, read_package
 from zson_jax.vocab import (ALL_SCENES, MAX_TARGETS_PER_ROOM, ROOM_TYPES, TARGET_INDEX, TARGETS, TARGETS_BY_ROOM,
                             TRAIN_SCENES, VOCAB, vocab_class)
 
-ACTIONS = ("MoveAhead", "RotateLeft", "RotateRight", "LookUp", "LookDown", "Done")
-NUM_ACTIONS = len(ACTIONS)
-DONE = 5
 NUM_ROT, NUM_HOR = len(geo.ROTATIONS), len(geo.HORIZONS)
 POSES_PER_POSITION = NUM_ROT * NUM_HOR
 UNREACHABLE = 32000  # L of a pose from which the target cannot be reached (or a target absent)
@@ -175,6 +172,7 @@ class SceneGeometry:
         by_id = {o.object_id: i for i, o in enumerate(objs)}
         O = len(objs)
         self.excluded = np.eye(O, dtype=bool)  # excluded[i, j]: box j never occludes object i
+        self.ancestors = np.zeros((O, O), bool)  # ancestors[i, j]: j is in i's chain of parent receptacles
         self.hidden = np.zeros(O, bool)
         parents = [[by_id[p] for p in o.parents if p in by_id] for o in objs]
         for i, o in enumerate(objs):
@@ -187,7 +185,7 @@ class SceneGeometry:
                     chain.add(j)
                     todo.extend(parents[j])
             for j in chain:
-                self.excluded[i, j] = True
+                self.excluded[i, j] = self.ancestors[i, j] = True
                 p = objs[j]
                 if (p.openable and not p.is_open and p.object_type not in geo.NO_ENCLOSURE
                         and geo.inside(o.center, p.lo, p.hi, margin=0.01)):
@@ -294,8 +292,8 @@ def compile_scene(scene: RawScene) -> dict:
 
 def _source_hash() -> str:
     h = hashlib.sha256(COMPILER_VERSION.encode())
-    here = Path(__file__).resolve().parent
-    for f in ("scenes.py", "geometry.py", "vocab.py", "ithor.py"):
+    here = Path(__file__).resolve().parent.parent
+    for f in ("scenes/__init__.py", "geometry.py", "vocab.py", "ithor.py", "actions.py"):
         h.update((here / f).read_bytes())
     return h.hexdigest()
 
@@ -455,48 +453,3 @@ def visible_objects(raw: RawScene, x, z, rotation, horizon) -> list[dict]:
                     "box": [round(float(v), 1) for v in boxes[0, r, h, o]],
                     "distance": round(float(np.linalg.norm(closest_pt - cam)), 3)})
     return out
-
-
-@cli
-def main(argv) -> int:
-    ap = argparse.ArgumentParser(prog="python -m zson_jax.scenes", description=__doc__.split("\n")[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    s = sub.add_parser("summary", help="scene bank statistics")
-    s.add_argument("--json", action="store_true")
-    s.add_argument("--no-cache", action="store_true", help="compile from scratch, ignore and keep the cache")
-    for name in ("visible", "show"):
-        p = sub.add_parser(name)
-        p.add_argument("scene")
-        p.add_argument("pose", nargs="*", type=float, help="X Z ROTATION HORIZON")
-        if name == "visible":
-            p.add_argument("--json", action="store_true")
-        else:
-            p.add_argument("--out", default=None, help="PNG path (default SCENE[_pose].png)")
-    args = ap.parse_args(argv)
-    if args.cmd == "summary":
-        bank, info = load_bank(use_cache=not args.no_cache, verbose=True)
-        out = summary(bank, info)
-        print(json.dumps(out) if args.json else json.dumps(out, indent=1))
-        return 0
-    scene_index(args.scene)
-    raw = read_package()[args.scene]
-    if args.cmd == "visible":
-        if len(args.pose) != 4:
-            raise UserError("visible needs the pose: SCENE X Z ROTATION HORIZON")
-        objs = visible_objects(raw, *args.pose)
-        if args.json:
-            print(json.dumps(objs))
-        else:
-            for o in objs:
-                print(f"{o['objectType']:>16} {str(o['vocab_class']):>16} box={o['box']} d={o['distance']}")
-        return 0
-    from zson_jax.plots import show_pose
-    if len(args.pose) not in (0, 4):
-        raise UserError("show takes SCENE or SCENE X Z ROTATION HORIZON")
-    path = show_pose(raw, args.pose or None, args.out)
-    print(f"wrote {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,264 @@
+"""The model registry and the three trainable models against independent references: parameter counts of the
+released PyTorch definitions (counted by hand), MJOLNIR-o's GCN against a numpy version of the released
+formula, its hierarchical reward on scripted trajectories, the ZS-Baseline view grid against the visibility
+test, one short training run per model."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from zson_jax import env as E
+from zson_jax import learning as Lr
+from zson_jax import models, viewgrid
+from zson_jax.actions import NUM_ACTIONS
+from zson_jax.errors import UserError
+from zson_jax.models import mjolnir
+from zson_jax.vocab import TARGET_INDEX, VOCAB, VOCAB_INDEX, parse_split
+
+H = 512
+
+
+def torch_lstm(inputs):
+    """nn.LSTMCell(inputs, 512): weight_ih, weight_hh, bias_ih, bias_hh."""
+    return 4 * H * inputs + 4 * H * H + 2 * 4 * H
+
+
+HEADS = (H * 6 + 6) + (H + 1)  # actor_linear, critic_linear
+# Ours has one LSTM bias where PyTorch has bias_ih + bias_hh (they only ever appear summed).
+ONE_BIAS = 4 * H
+
+
+def count(params):
+    return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
+
+
+def init_params(name, n, ctx=None, obs=None):
+    spec = models.get(name)
+    net = spec.build(models.ModelOptions(num_rows=n))
+    obs = jnp.zeros((2, n, 5)) if obs is None else obs
+    B = jax.tree.leaves(obs)[0].shape[0]
+    return net, net.init(jax.random.PRNGKey(0), spec.initial_carry(B), obs, jnp.zeros((B, NUM_ACTIONS)), ctx or {})
+
+
+@pytest.mark.parametrize("n", [97, 93])
+def test_ssnet_parameter_count_matches_release(n):
+    # SelfAttention_test as released, less its unused modules (embed_action and action_predict_linear are
+    # never called in forward): Q, K, V Linear(5, 5, no bias), LSTMCell(5n + 6, 512), actor, critic.
+    released = 3 * 25 + torch_lstm(5 * n + 6) + HEADS
+    _, params = init_params("ssnet", n)
+    assert count(params) == released - ONE_BIAS
+
+
+def test_zs_baseline_parameter_count_matches_release_with_the_stated_substitution():
+    # BaseModel as released: conv1 Conv2d(512, 64, 1), embed_glove Linear(300, 64), embed_action Linear(6, 10),
+    # pointwise Conv2d(138, 64, 1), LSTMCell(3136, 512), actor, critic (action_predict_linear unused).
+    released = (512 * 64 + 64) + (300 * 64 + 64) + (6 * 10 + 10) + (138 * 64 + 64) + torch_lstm(3136) + HEADS
+    # The substitution: the 512 ResNet channels become a learned class embedding (tokens x 64) plus depth.
+    substituted = released - (512 * 64 + 64) + viewgrid.NUM_TOKENS * 64 + (65 * 64 + 64)
+    ctx = {"target_glove": jnp.zeros((22, 300))}
+    obs = {"token": jnp.zeros((2, 49), jnp.int32), "depth": jnp.zeros((2, 49)), "target": jnp.zeros(2, jnp.int32)}
+    _, params = init_params("zs_baseline", 93, ctx, obs)
+    assert count(params) == substituted - ONE_BIAS
+
+
+@pytest.mark.parametrize("split", ["normal", "14_8"])
+def test_mjolnir_parameter_count_matches_release(split):
+    n = len(parse_split(split).rows)
+    d = n + 300
+    # MJOLNIR_O as released (n = 101 there): A (a Parameter, trained), embed_action Linear(6, 10),
+    # LSTMCell(10 + 5n + 512, 512), actor, critic, W0, W1 (d x d), W2 (d x 5), W3 (10 x 1), final_mapping
+    # Linear(n, 512); all_glove is a Parameter with requires_grad False, action_predict_linear is unused.
+    released = n * n + 70 + torch_lstm(10 + 5 * n + 512) + HEADS + 2 * d * d + d * 5 + 10 + (n * 512 + 512)
+    ctx = {"adj": jnp.eye(n), "node_glove": jnp.zeros((n, 300))}
+    _, params = init_params("mjolnir", n, ctx)
+    assert count(params) == released - ONE_BIAS
+
+
+def test_release_adjacency_normalisation():
+    a = np.array([[1, 1, 0], [0, 1, 0], [1, 1, 1]], np.float32)  # directed, as the stored graph
+    d = 1 / np.sqrt(a.sum(1))
+    want = np.array([[d[i] * a[j, i] * d[j] for j in range(3)] for i in range(3)])  # (A D)^T D, by hand
+    np.testing.assert_allclose(mjolnir.normalize_adj(a), want, rtol=1e-6)
+    full = mjolnir.adjacency_101()
+    assert full.shape == (101, 101) and full.sum() == 614 and np.diag(full).sum() == 54  # as stored: 614 edges
+    empty = np.zeros((2, 2), np.float32)
+    assert (mjolnir.normalize_adj(empty) == 0).all()  # the release maps 1/sqrt(0) to 0
+
+
+def test_gcn_against_numpy_version_of_the_release():
+    n = 7
+    rng = np.random.default_rng(0)
+    adj = rng.random((n, n)).astype(np.float32)
+    glove = rng.normal(size=(n, 300)).astype(np.float32)
+    obs = np.zeros((3, n, 5), np.float32)
+    obs[:, :, 0] = rng.random((3, n)) < 0.5
+    obs[:, :, 1:4] = rng.random((3, n, 3)) * obs[:, :, :1]
+    obs[:, :, 4] = rng.random(n)
+    ctx = {"adj": jnp.asarray(adj), "node_glove": jnp.asarray(glove)}
+    net, params = init_params("mjolnir", n, ctx, jnp.asarray(obs))
+    prepared = net.apply(params, ctx, method="prepare")
+    got = net.apply(params, jnp.asarray(obs), prepared, method="gcn")
+    p = jax.tree.map(np.asarray, params["params"])
+    A = p["graph"]["adj"]
+    np.testing.assert_array_equal(A, adj)  # initialised with the given graph
+    relu = lambda x: np.maximum(x, 0)  # noqa: E731
+    for b in range(3):  # MJOLNIR_O.new_gcn_embed, one observation at a time
+        x = np.concatenate([np.repeat(obs[b, None, :, 0], n, 0), glove], 1)
+        x = relu(A @ x @ p["graph"]["W0"])
+        x = relu(A @ x @ p["W1"])
+        x = relu(A @ x @ p["W2"])
+        x = relu(A @ np.concatenate([x, obs[b]], 1) @ p["W3"])
+        want = x.reshape(1, n) @ p["final_mapping"]["kernel"] + p["final_mapping"]["bias"]
+        np.testing.assert_allclose(got[b], want[0], rtol=2e-4, atol=2e-5)
+    # and the whole forward: the LSTM input is [5n context, action embedding, 512]
+    carry, logits, value = net.apply(params, models.get("mjolnir").initial_carry(3), jnp.asarray(obs),
+                                     jnp.zeros((3, 6)), ctx)
+    chex.assert_shape([logits, value, carry[0]], [(3, 6), (3,), (3, 512)])
+    assert p["lstm"]["kernel"].shape == (5 * n + 10 + 512 + 512, 4 * 512)
+
+
+def test_first_layer_backward_matches_autodiff():
+    """MJOLNIR's hand-written first-layer backward (sums as matrix products) against autodiff of the formula."""
+    k = jax.random.split(jax.random.PRNGKey(7), 4)
+    a1, u, c, w = jax.random.normal(k[0], (5,)), jax.random.normal(k[1], (3, 4)), jax.random.normal(k[2], (5, 4)), \
+        jax.random.normal(k[3], (5, 3, 4))
+    plain = lambda a1, u, c: jax.nn.relu(a1[:, None, None] * u[None] + c[:, None, :])  # noqa: E731
+    np.testing.assert_array_equal(mjolnir.first_layer(a1, u, c), plain(a1, u, c))
+    loss = lambda f: lambda *x: (f(*x) * w).sum()  # noqa: E731
+    got = jax.grad(loss(mjolnir.first_layer), argnums=(0, 1, 2))(a1, u, c)
+    want = jax.grad(loss(plain), argnums=(0, 1, 2))(a1, u, c)
+    for g, r in zip(got, want):
+        np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-6)
+
+
+def test_unknown_model_names_the_valid_ones():
+    with pytest.raises(UserError, match="unknown model 'ssnt': models are ssnet, zs_baseline, mjolnir, random"):
+        models.get("ssnt")
+
+
+@pytest.fixture(scope="module")
+def kitchen(bank):
+    b, info = bank
+    return b, info, info["scenes"].index("FloorPlan1")
+
+
+def test_hierarchical_reward_on_scripted_trajectories(kitchen):
+    """A Toaster episode in FloorPlan1: parents reward their c2p probability the first time they are seen,
+    the largest first when several are, and never twice in an episode; a reset clears the record."""
+    b, info, s = kitchen
+    split = parse_split("18_4")  # Toaster unseen: it is still a target the reward can be asked about
+    p = E.make_params(b, split, tables=mjolnir.tables)
+    cfg = Lr.model_env(E.EnvConfig(num_rows=len(split.rows)), models.get("mjolnir"))
+    target = TARGET_INDEX["Toaster"]
+    parents = mjolnir.c2p_prob()["Kitchen"]["Toaster"]
+    det = np.asarray(b.det_class)
+    off, num = int(b.pose_offset[s]), int(b.num_poses[s])
+    kept = set(split.rows)
+
+    def seen_parents(pose):
+        vis = {VOCAB[c] for c in det[pose] if c >= 0 and c in kept}
+        return {k: v for k, v in parents.items() if k in vis}
+
+    # a start pose that sees no parent, and a walk of random actions from it
+    start = next(q for q in range(off, off + num, 2) if not seen_parents(q))
+    slot = int(np.flatnonzero(np.asarray(b.target_id[s]) == target)[0])
+    state = E.start_state(p, s, slot, (start - off) // 16, (start - off) // 2 % 8, 30)
+    rng = np.random.default_rng(3)
+    rewarded, checked = set(), 0
+    for _ in range(200):
+        a = int(rng.integers(0, 5))  # no Done: the episode goes on
+        nxt = int(b.next_pose[int(state.pose), a])
+        fresh = {k: v for k, v in seen_parents(nxt).items() if k not in rewarded}
+        state, r, term, trunc, _ = E.transition(cfg, p, state.replace(t=jnp.zeros((), jnp.int32)), a)
+        if fresh:
+            best = max(fresh.values())
+            name = next(k for k, v in fresh.items() if v == best)  # the first in the file's order on a tie
+            assert float(r) == pytest.approx(best), (fresh, float(r))
+            rewarded.add(name)
+            checked += 1
+        else:
+            assert float(r) == pytest.approx(E.STEP_PENALTY)
+    assert checked >= 2  # the walk did meet parents (and more than one)
+    # partial_reward=false: only the step penalty
+    off_cfg = Lr.model_env(E.EnvConfig(num_rows=len(split.rows), partial_reward=False), models.get("mjolnir"))
+    fresh_state = E.start_state(p, s, slot, (start - off) // 16, (start - off) // 2 % 8, 30)
+    for a in range(5):
+        _, r, *_ = E.transition(off_cfg, p, fresh_state, a)
+        assert float(r) == pytest.approx(E.STEP_PENALTY)
+    assert int(E.start_state(p, s, slot, 0, 0, 30).rewarded) == 0
+
+
+def test_view_grid_agrees_with_the_visibility_test(bank):
+    """Where a cell's ray meets a vocabulary object well within 1.5 m, the detector sees that class; what
+    the detector sees with a large box shows in the grid; pose order is the bank's."""
+    from zson_jax.ithor import read_package
+
+    b, info = bank
+    raw = read_package()
+    agree = total = big_seen = big_total = 0
+    for name in ("FloorPlan1", "FloorPlan215", "FloorPlan305", "FloorPlan412"):
+        s = info["scenes"].index(name)
+        tokens, depth = viewgrid.scene_grids(raw[name])
+        off, num = int(b.pose_offset[s]), int(b.num_poses[s])
+        assert len(tokens) == num
+        det = np.asarray(b.det_class[off:off + num])
+        feat = np.asarray(b.det_feat[off:off + num])
+        for q in range(0, num, 7):
+            near = (tokens[q] >= viewgrid.FIRST_CLASS) & (depth[q] < 1.2)
+            cls = set((tokens[q][near] - viewgrid.FIRST_CLASS).tolist())
+            dets = set(det[q][det[q] >= 0].tolist())
+            agree += len(cls & dets)
+            total += len(cls)
+            grid_all = set((tokens[q][tokens[q] >= viewgrid.FIRST_CLASS] - viewgrid.FIRST_CLASS).tolist())
+            for k in np.flatnonzero((det[q] >= 0) & (feat[q, :, 2] > 0.25)):  # boxes over a quarter frame
+                big_total += 1
+                big_seen += int(det[q, k]) in grid_all
+    assert total > 200 and big_total > 100
+    assert agree / total > 0.9, agree / total
+    assert big_seen / big_total > 0.8, big_seen / big_total
+
+
+def test_view_grid_on_a_hand_made_scene():
+    from conftest import make_scene, obj
+
+    # a fridge 1 m ahead of the camera at (0, 0) facing +z; a closed cabinet holding a mug to the right
+    objs = [obj("Fridge|1", "Fridge", [-0.4, 0.0, 1.0], [0.4, 2.2, 1.6]),
+            obj("Cabinet|1", "Cabinet", [2.0, 0.0, -0.5], [3.0, 2.5, 0.5], openable=True),
+            obj("Mug|1", "Mug", [2.4, 1.2, -0.1], [2.6, 1.4, 0.1], parents=["Cabinet|1"])]
+    scene = make_scene(objs, [[0.0, 0.0]])
+    tokens, depth = viewgrid.scene_grids(scene, positions=np.array([[0.0, 0.0]]))
+    centre = 24  # row 3, column 3 of the 7 x 7 grid, looking ahead (rotation 0, horizon 0)
+    assert tokens[0, centre] == viewgrid.FIRST_CLASS + VOCAB_INDEX["Fridge"]
+    assert depth[0, centre] == pytest.approx(1.0, abs=1e-3)
+    right = 2 * 2  # rotation 90 (faces +x), horizon 0: the closed cabinet, not the mug inside
+    assert tokens[right, centre] == viewgrid.FIRST_CLASS + VOCAB_INDEX["Cabinet"]
+    assert tokens[1, 48] == viewgrid.FLOOR  # bottom-right cell looking down at an empty floor
+
+
+@pytest.mark.parametrize("name", ["ssnet", "zs_baseline", "mjolnir"])
+def test_short_training_run_per_model(bank, name):
+    """Three updates through make_train: finite losses, parameters that move, the model's observation shape."""
+    b, _ = bank
+    split = parse_split("18_4")
+    spec = models.get(name)
+    ep = E.make_params(b, split, tables=spec.tables)
+    static = Lr.StaticConfig(env=E.EnvConfig(num_rows=len(split.rows)), model=name, num_envs=4, rollout_steps=5)
+    init, update, chunk, train, _ = Lr.make_train(static)
+    r0 = jax.jit(init)(jax.random.PRNGKey(0), Lr.HParams.make(lr=1e-3), ep)
+    r, m = jax.jit(chunk, static_argnums=3)(r0, Lr.HParams.make(lr=1e-3), ep, 3)
+    assert int(r.updates) == 3 and float(m["steps"]) == 60
+    assert all(np.isfinite(float(v)) for v in m.values())
+    moved = jax.tree.map(lambda a, c: bool(jnp.any(a != c)), r0.params, r.params)
+    assert all(jax.tree.leaves(moved)), moved
+    if name == "zs_baseline":
+        chex.assert_shape([r.obs["token"], r.obs["depth"]], [(4, 49), (4, 49)])
+    else:
+        chex.assert_shape(r.obs, (4, len(split.rows), 5))
+
+
+def test_random_model_cannot_be_trained():
+    static = Lr.StaticConfig(env=E.EnvConfig(num_rows=97), model="random")
+    with pytest.raises(ValueError, match="no parameters to train"):
+        Lr.make_train(static)

@@ -1,0 +1,154 @@
+"""Runs: what a config builds (`Experiment`), run directories and their guards, checkpoints, versions."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+from importlib import metadata
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from zson_jax import env as E
+from zson_jax import evaluation as EV
+from zson_jax import learning as Lr
+from zson_jax import models
+from zson_jax.config import RUN_INDEPENDENT, TrainConfig, from_saved, to_dict
+from zson_jax.errors import UserError
+from zson_jax.ithor import package_path
+from zson_jax.scenes import load_bank
+from zson_jax.vocab import parse_split
+
+
+def static_config(cfg: TrainConfig, env_cfg: E.EnvConfig) -> Lr.StaticConfig:
+    """The one translation of a TrainConfig into the trainer's static settings (train, evaluate, bench)."""
+    return Lr.StaticConfig(env=env_cfg, model=cfg.model, num_envs=cfg.num_envs, rollout_steps=cfg.rollout_steps,
+                           self_attention=cfg.self_attention, max_grad_norm=cfg.max_grad_norm,
+                           updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype)
+
+
+def hparams(cfg: TrainConfig) -> Lr.HParams:
+    return Lr.HParams.make(cfg.lr, cfg.entropy_coef, cfg.value_coef, cfg.gamma, cfg.gae_tau, cfg.partial_reward_scale)
+
+
+class Experiment:
+    """What a config builds: the split, the model's spec, the bank's device arrays, the static config and (for a
+    trainable model) the train functions."""
+
+    def __init__(self, cfg: TrainConfig, bank_info=None):
+        self.cfg = cfg
+        self.split = parse_split(cfg.split)
+        self.spec = models.get(cfg.model)
+        self.bank, self.info = bank_info or load_bank()
+        # A sharded run builds observations with XLA: GSPMD cannot split the kernel's batch and would gather it.
+        observe = "xla" if cfg.observe == "auto" and cfg.devices != 1 else cfg.observe
+        self.env_cfg = E.EnvConfig(num_rows=len(self.split.rows), partial_reward=cfg.partial_reward, observe=observe)
+        self.env_params = E.make_params(self.bank, self.split, cfg.partial_reward_scale, cfg.glove or None,
+                                        tables=self.spec.tables)
+        self.static = static_config(cfg, self.env_cfg)
+        self.hp = hparams(cfg)
+        if self.spec.trainable:
+            self.init, self.update, self.chunk, self.train, self.model = Lr.make_train(self.static)
+
+    def episodes(self, per_room=None, seed=None):
+        return EV.make_episodes(self.bank, self.split, per_room or self.cfg.eval_episodes_per_room,
+                                self.cfg.eval_seed if seed is None else seed)
+
+    def evaluate(self, params, episodes, seed=0, model=None):
+        """eval.json's dict for this config's model (or `model`, e.g. "random", whose params are {})."""
+        model = model or self.cfg.model
+        s, n = EV.evaluate(params, model, self.static.model_options, self.env_cfg, self.env_params, episodes, seed)
+        res = EV.metrics(episodes, s, n, self.split)
+        res["model"] = model
+        return res
+
+
+def versions() -> dict:
+    pk = ("jax", "jaxlib", "flax", "optax", "chex", "numpy", "orbax-checkpoint", "omegaconf")
+    data = package_path().parent
+    return {"python": platform.python_version(), "platform": platform.platform(),
+            "packages": {p: metadata.version(p) for p in pk},
+            "data_sha256": {f.name: hashlib.sha256(f.read_bytes()).hexdigest()
+                            for f in sorted(data.iterdir()) if f.suffix in (".gz", ".txt", ".tsv", ".json")}}
+
+
+def atomic_write(path: Path, text: str):
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+class Checkpoints:
+    """Orbax checkpoints of the whole runner state plus the host counters; writes are atomic (orbax
+    finalises a step directory only when complete), so a kill mid-write leaves the previous one usable."""
+
+    def __init__(self, directory: Path):
+        import orbax.checkpoint as ocp
+
+        self.ocp = ocp
+        self.mngr = ocp.CheckpointManager(directory.resolve(), options=ocp.CheckpointManagerOptions(
+            max_to_keep=2, create=True, enable_async_checkpointing=False))
+
+    def latest(self):
+        return self.mngr.latest_step()
+
+    def save(self, step: int, runner, host: dict):
+        from flax import serialization
+
+        tree = {"runner": serialization.to_state_dict(runner), "host": {k: np.asarray(v) for k, v in host.items()}}
+        self.mngr.save(step, args=self.ocp.args.StandardSave(tree))
+        self.mngr.wait_until_finished()
+
+    def restore(self, template_runner, host_template: dict, step: int | None = None):
+        from flax import serialization
+
+        step = self.latest() if step is None else step
+        target = {"runner": serialization.to_state_dict(template_runner),
+                  "host": {k: np.asarray(v) for k, v in host_template.items()}}
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), target)
+        try:
+            tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(abstract))
+        except Exception as e:  # orbax raises several types for mismatched or damaged trees
+            raise UserError(f"checkpoint {step} cannot be restored into this config ({type(e).__name__}: "
+                            f"{str(e).splitlines()[0][:160]})")
+        runner = serialization.from_state_dict(template_runner, tree["runner"])
+        return step, runner, {k: v.item() for k, v in tree["host"].items()}
+
+
+def prepare_out_dir(cfg: TrainConfig) -> Path:
+    out = Path(cfg.out_dir)
+    conf = out / "config.json"
+    updated = None
+    if conf.exists():
+        if not cfg.resume:
+            raise UserError(f"out_dir {out} already holds a run (config.json); pass resume=true to continue it or "
+                            f"choose another out_dir")
+        try:
+            old = from_saved(json.loads(conf.read_text()))
+        except json.JSONDecodeError:
+            raise UserError(f"{conf} is not valid JSON: cannot resume from it")
+        new = to_dict(cfg)
+        diff = sorted(k for k in new if k not in RUN_INDEPENDENT and old.get(k) != new[k])
+        if diff:
+            changes = ", ".join(f"{k}: {old.get(k)!r} -> {new[k]!r}" for k in diff)
+            raise UserError(f"checkpoint in {out} is from a different config ({changes})")
+        # The run-independent keys as this resume sets them (a raised total_episodes says how long the run
+        # now is), so that config.json keeps describing the run; resume itself stays as first recorded.
+        new["resume"] = old.get("resume", False)
+        updated = new if new != old else None
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise UserError(f"out_dir {out} is not writable: {e.strerror}")
+    if updated is not None:  # only set when resuming an existing run
+        atomic_write(conf, json.dumps(updated, indent=1))
+    if not conf.exists():
+        atomic_write(conf, json.dumps(to_dict(cfg), indent=1))
+        atomic_write(out / "versions.json", json.dumps(versions(), indent=1))
+    return out
