@@ -1,6 +1,16 @@
+import atexit
+import os
+import shutil
+import tempfile
 
 import numpy as np
 import pytest
+
+# One persistent XLA compilation cache for the session, shared with the command lines the tests start: many
+# tests compile the same tiny programs (same HLO, same executable), so each is compiled once per test run.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="zson_jax_test_xla_cache_")
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], True)
 
 from zson_jax.ithor import RawScene, SceneObject
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=2",
+TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=10",
         "eval_episodes_per_room=2"]
 
 
@@ -18,6 +18,23 @@ def run(module, *args, env=None, timeout=300):
     e = dict(os.environ, **(env or {}))
     return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, env=e,
                           timeout=timeout)
+
+
+def call(module, *args):
+    """A command's main(argv) in this process (no interpreter start, bank and compiled programs shared):
+    what `run` returns, for the checks that need no process of their own."""
+    import contextlib
+    import importlib
+    import io
+
+    out, err = io.StringIO(), io.StringIO()
+    handler = signal.getsignal(signal.SIGINT)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = importlib.import_module(module).main(list(args))
+    finally:
+        signal.signal(signal.SIGINT, handler)
+    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
 
 
 def assert_user_error(r, msg):
@@ -46,7 +63,11 @@ def assert_user_error(r, msg):
     (["out_dir=/proc/zson"], "is not writable"),
 ])
 def test_train_bad_input(args, msg):
-    assert_user_error(run("zson_jax.train", *args), msg)
+    assert_user_error(call("zson_jax.train", *args), msg)
+
+
+def test_bad_input_from_the_real_command_line():
+    assert_user_error(run("zson_jax.train", "num_env=4"), "unknown key 'num_env' (did you mean: num_envs")
 
 
 def test_missing_word_vectors_and_scene_file(tmp_path):
@@ -63,13 +84,13 @@ def test_missing_word_vectors_and_scene_file(tmp_path):
 
 
 def test_evaluate_bad_input(tmp_path):
-    assert_user_error(run("zson_jax.evaluate"), "pass run_dir=DIR (a training run), or model=random split=SPLIT")
-    assert_user_error(run("zson_jax.evaluate", "model=ssnet"), "model=ssnet is trained: pass run_dir=DIR")
-    assert_user_error(run("zson_jax.evaluate", "model=rand"), "unknown model 'rand'")
-    assert_user_error(run("zson_jax.evaluate", f"run_dir={tmp_path}"), "is not a run directory")
+    assert_user_error(call("zson_jax.evaluate"), "pass run_dir=DIR (a training run), or model=random split=SPLIT")
+    assert_user_error(call("zson_jax.evaluate", "model=ssnet"), "model=ssnet is trained: pass run_dir=DIR")
+    assert_user_error(call("zson_jax.evaluate", "model=rand"), "unknown model 'rand'")
+    assert_user_error(call("zson_jax.evaluate", f"run_dir={tmp_path}"), "is not a run directory")
     (tmp_path / "config.json").write_text(json.dumps({"split": "18_4"}))
-    assert_user_error(run("zson_jax.evaluate", f"run_dir={tmp_path}"), "no checkpoint")
-    assert_user_error(run("zson_jax.evaluate", f"run_dir={tmp_path}", "episodes_per_rom=3"), "unknown key")
+    assert_user_error(call("zson_jax.evaluate", f"run_dir={tmp_path}"), "no checkpoint")
+    assert_user_error(call("zson_jax.evaluate", f"run_dir={tmp_path}", "episodes_per_rom=3"), "unknown key")
 
 
 def read_run(d: Path):
@@ -92,14 +113,14 @@ def test_ssnet_ablation_matches_reference(tmp_path):
     args = [f"{k}={str(saved[k]).lower() if isinstance(saved[k], bool) else saved[k]}"
             for k in ("split", "self_attention", "partial_reward", "matmul_dtype", "num_envs", "rollout_steps",
                       "updates_per_call", "checkpoint_every", "eval_episodes_per_room", "total_episodes")]
-    r = run("zson_jax.train", *args, f"out_dir={d}")
+    r = call("zson_jax.train", *args, f"out_dir={d}")
     assert r.returncode == 0, r.stderr[-3000:]
     assert_matches_reference(d, "ssnet_reference_sa_off")
 
 
 def test_random_model_evaluates_without_a_run(tmp_path):
     out = tmp_path / "rnd"
-    r = run("zson_jax.evaluate", "model=random", "split=18_4", "episodes_per_room=5", f"out_dir={out}")
+    r = call("zson_jax.evaluate", "model=random", "split=18_4", "episodes_per_room=5", f"out_dir={out}")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| Random (5 episodes per room and group) |" in r.stdout and "| Random (paper) |" in r.stdout
     ev = json.loads((out / "eval_episodes_per_room=5.json").read_text())
@@ -120,33 +141,33 @@ def test_reproducible_and_guarded_out_dir(tmp_path):
     ma, ea = read_run(a)
     assert len(ma.splitlines()) >= 2
     assert_matches_reference(a, "ssnet_reference")
+    trained = (a / "eval.json").read_bytes()
     assert "packages" in json.loads((a / "versions.json").read_text())
     # a second run into the same directory without resume is refused; nothing there is touched
     before = {p: p.read_bytes() for p in a.iterdir() if p.is_file()}
-    assert_user_error(run("zson_jax.train", *TINY, "total_episodes=60", f"out_dir={a}"), "already holds a run")
-    assert_user_error(run("zson_jax.train", *TINY, "total_episodes=60", "lr=0.002", f"out_dir={a}", "resume=true"),
+    assert_user_error(call("zson_jax.train", *TINY, "total_episodes=60", f"out_dir={a}"), "already holds a run")
+    assert_user_error(call("zson_jax.train", *TINY, "total_episodes=60", "lr=0.002", f"out_dir={a}", "resume=true"),
                       "from a different config (lr: 0.0007 -> 0.002)")
     assert before == {p: p.read_bytes() for p in a.iterdir() if p.is_file()}
-    # evaluate reproduces the run's own evaluation from its last checkpoint
-    r = run("zson_jax.evaluate", f"run_dir={a}")
+    # evaluate reproduces the run's own evaluation from its last checkpoint, byte for byte
+    r = call("zson_jax.evaluate", f"run_dir={a}")
     assert r.returncode == 0, r.stderr[-2000:]
-    ev = json.loads((a / "eval.json").read_text())
-    assert ev["unseen"] == ea["unseen"] and ev["seen"] == ea["seen"]
+    assert (a / "eval.json").read_bytes() == trained
     # other settings write files of their own and leave the run's eval.json as it was
     own = (a / "eval.json").read_bytes()
     steps = sorted(int(c.name) for c in (a / "checkpoints").iterdir() if c.name.isdigit())
-    r = run("zson_jax.evaluate", f"run_dir={a}", "seed=5", f"checkpoint={steps[0]}")
+    r = call("zson_jax.evaluate", f"run_dir={a}", "seed=5", f"checkpoint={steps[0]}")
     assert r.returncode == 0, r.stderr[-2000:]
     other = json.loads((a / f"eval_checkpoint={steps[0]},seed=5.json").read_text())
     assert other["checkpoint"] == steps[0] and (a / f"episodes_checkpoint={steps[0]},seed=5.json").exists()
     assert (a / "eval.json").read_bytes() == own
     # extending the finished run gives what a run of that length from scratch gives, and config.json then
     # states the new length
-    r = run("zson_jax.train", *TINY, "total_episodes=90", f"out_dir={a}", "resume=true")
+    r = call("zson_jax.train", *TINY, "total_episodes=90", f"out_dir={a}", "resume=true")
     assert r.returncode == 0, r.stderr[-2000:]
     saved = json.loads((a / "config.json").read_text())
     assert saved["total_episodes"] == 90 and saved["resume"] is False
-    r = run("zson_jax.train", *TINY, "total_episodes=90", f"out_dir={b}_90")
+    r = call("zson_jax.train", *TINY, "total_episodes=90", f"out_dir={b}_90")
     assert r.returncode == 0, r.stderr[-2000:]
     assert read_run(a) == read_run(Path(f"{b}_90"))
 
@@ -158,22 +179,23 @@ def test_baseline_model_trains_and_evaluates_from_the_command_line(tmp_path):
     assert "| MJOLNIR-o (this run" in r.stdout and "| MJOLNIR-o (paper) |" in r.stdout
     assert json.loads((d / "config.json").read_text())["model"] == "mjolnir"
     assert json.loads((d / "eval.json").read_text())["model"] == "mjolnir"
-    r = run("zson_jax.evaluate", f"run_dir={d}", "seed=1")  # restores the model's checkpoint
+    r = call("zson_jax.evaluate", f"run_dir={d}", "seed=1")  # restores the model's checkpoint
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((d / "eval_seed=1.json").read_text())["model"] == "mjolnir"
 
 
 def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
-    args = [*TINY, "total_episodes=400"]
+    # checkpoints every 20 updates (TINY's 2 make 65 saves, most of the test's time)
+    args = [*(a for a in TINY if not a.startswith("checkpoint_every=")), "checkpoint_every=20", "total_episodes=400"]
     ref = tmp_path / "ref"
-    r = run("zson_jax.train", *args, f"out_dir={ref}")
+    r = call("zson_jax.train", *args, f"out_dir={ref}")
     assert r.returncode == 0, r.stderr[-3000:]
     killed = tmp_path / "killed"
     p = subprocess.Popen([sys.executable, "-m", "zson_jax.train", *args, f"out_dir={killed}"],
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ck = killed / "checkpoints"
     deadline = time.time() + 240
-    while time.time() < deadline and not (ck.exists() and any(c.name.isdigit() and int(c.name) >= 4
+    while time.time() < deadline and not (ck.exists() and any(c.name.isdigit() and int(c.name) >= 40
                                                              for c in ck.iterdir())):
         time.sleep(0.05)
     p.send_signal(signal.SIGKILL)
@@ -183,7 +205,7 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     half = ck / "9998.orbax-checkpoint-tmp-1"
     half.mkdir()
     (half / "_CHECKPOINT_METADATA").write_text("{trunc")
-    r = run("zson_jax.train", *args, f"out_dir={killed}", "resume=true")
+    r = call("zson_jax.train", *args, f"out_dir={killed}", "resume=true")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "resumed from checkpoint" in r.stderr
     assert read_run(killed) == read_run(ref)
@@ -191,7 +213,7 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
 
 def test_nan_in_training_stops_with_last_good_checkpoint(tmp_path):
     d = tmp_path / "nan"
-    r = run("zson_jax.train", *TINY, "total_episodes=400", "lr=1e30", f"out_dir={d}")
+    r = call("zson_jax.train", *TINY, "total_episodes=400", "lr=1e30", f"out_dir={d}")
     assert_user_error(r, "NaN or inf in training at update")
     assert (d / "checkpoints").exists() and not (d / "eval.json").exists()
 
@@ -206,7 +228,7 @@ def test_bench_prints_one_json_line():
         assert k in out and out[k] >= 0, k
     assert out["num_envs"] == 8 and out["flops_per_step"] > 1e6  # an LSTM 512 forward alone is ~4 MFLOP
     assert out["observe"] == "kernel"  # auto takes the kernel here (a compiler is installed)
-    assert_user_error(run("zson_jax.bench", "num_envs=x"), "expected a value of type int")
+    assert_user_error(call("zson_jax.bench", "num_envs=x"), "expected a value of type int")
 
 
 def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):

@@ -1,4 +1,5 @@
-"""A2C pieces against numpy references, the LSTM reset, and the vmapped sweep against single runs."""
+"""A2C pieces against numpy references and the LSTM reset (tests/test_sweep.py checks vmapped members against
+runs alone)."""
 
 import chex
 import jax
@@ -98,21 +99,6 @@ def small(bank):
     ep = E.make_params(b, split)
     static = Lr.StaticConfig(env=E.EnvConfig(num_rows=len(split.rows)), num_envs=4, rollout_steps=5)
     return static, ep
-
-
-def test_sweep_vmap_matches_single_runs(small):
-    static, ep = small
-    init, update, chunk, train, _ = Lr.make_train(static)
-    keys = jnp.stack([jax.random.PRNGKey(1), jax.random.PRNGKey(2)])
-    hps = jax.tree.map(lambda *x: jnp.stack(x), Lr.HParams.make(lr=1e-3), Lr.HParams.make(lr=3e-3, entropy_coef=0.02))
-    fn = jax.jit(train, static_argnums=3)
-    both, m_both = jax.jit(jax.vmap(train, in_axes=(0, 0, None, None)), static_argnums=3)(keys, hps, ep, 3)
-    for i in range(2):
-        one, m_one = fn(keys[i], jax.tree.map(lambda x: x[i], hps), ep, 3)
-        chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], both.params), one.params, rtol=1e-4, atol=1e-6)
-        np.testing.assert_array_equal(np.asarray(both.env_state.pose[i]), np.asarray(one.env_state.pose))
-        assert float(m_both["episodes"][i]) == float(m_one["episodes"])
-    assert not np.allclose(both.params["params"]["actor"]["kernel"][0], both.params["params"]["actor"]["kernel"][1])
 
 
 def test_update_shapes_and_finite(small):

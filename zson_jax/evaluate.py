@@ -102,7 +102,8 @@ def main(argv) -> int:
     episodes = ex.episodes(per_room, seed)
     EV.save_episodes(run_dir / f"episodes{tag}.json", episodes)
     res = ex.evaluate(runner.params, episodes, seed=seed)
-    res["checkpoint"] = int(step)
+    if tag:  # the run's own evaluation is written as training writes it, so it reproduces its bytes
+        res["checkpoint"] = int(step)
     atomic_write(run_dir / f"eval{tag}.json", json.dumps(res, indent=1))
     print(EV.table({f"{ex.spec.label} (checkpoint {step})": res}, ex.split.name, paper=("Random", ex.spec.label)))
     print(f"wrote {run_dir / f'eval{tag}.json'}", file=sys.stderr)

@@ -10,6 +10,7 @@ actions are sampled from the policy, as in the paper.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from functools import lru_cache
 from pathlib import Path
@@ -151,6 +152,10 @@ def table(rows: dict, split_name: str, paper=("Random", "SSNet")) -> str:
 
 
 def evaluate(params, model: str, opts: models.ModelOptions, env_cfg, env_params, episodes, seed=0):
+    # The evaluator ignores rewards, and Random the model options: one compiled evaluator serves them all.
+    env_cfg = dataclasses.replace(env_cfg, partial_reward=True)
+    if not models.get(model).trainable:
+        opts = models.ModelOptions(num_rows=opts.num_rows)
     fn = make_evaluator(model, opts, env_cfg)
     ep = {k: jnp.asarray(v) for k, v in episodes.items()}
     success, length = fn(params, env_params, ep, jax.random.key(seed))

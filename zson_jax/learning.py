@@ -225,23 +225,28 @@ def model_env(env_cfg: E.EnvConfig, spec: models.ModelSpec) -> E.EnvConfig:
     return dataclasses.replace(env_cfg, observation=spec.observation, partial=spec.partial_reward)
 
 
-def shard_runner(runner: Runner, mesh) -> Runner:
+def runner_shardings(runner: Runner, mesh) -> Runner:
     """Data parallelism with jax.sharding: the environment batch (every per-env array) is split over the
     mesh's `data` axis, parameters and optimizer state are replicated. Under jit, GSPMD then runs each
     device's environments locally and all-reduces the batch-mean gradients, so one program serves one
     device, several, or several hosts (after `jax.distributed.initialize()`, with a mesh over all devices).
     Build the EnvConfig with observe="xla" for such a run (train does): GSPMD cannot split the CPU
-    observation kernel's batch and would gather it to every device."""
+    observation kernel's batch and would gather it to every device. Returns the sharding of every leaf."""
     from jax.sharding import NamedSharding, PartitionSpec
 
     batch = NamedSharding(mesh, PartitionSpec("data"))
     replicated = NamedSharding(mesh, PartitionSpec())
-    put = lambda tree, s: jax.tree.map(lambda x: jax.device_put(x, s), tree)  # noqa: E731
-    return runner.replace(params=put(runner.params, replicated), opt_state=put(runner.opt_state, replicated),
-                          env_state=put(runner.env_state, batch), obs=put(runner.obs, batch),
-                          first=put(runner.first, batch), carry=put(runner.carry, batch),
-                          prev_probs=put(runner.prev_probs, batch), key=put(runner.key, replicated),
-                          updates=put(runner.updates, replicated))
+    every = lambda tree, s: jax.tree.map(lambda _: s, tree)  # noqa: E731
+    return runner.replace(params=every(runner.params, replicated), opt_state=every(runner.opt_state, replicated),
+                          env_state=every(runner.env_state, batch), obs=every(runner.obs, batch),
+                          first=every(runner.first, batch), carry=every(runner.carry, batch),
+                          prev_probs=every(runner.prev_probs, batch), key=every(runner.key, replicated),
+                          updates=every(runner.updates, replicated))
+
+
+def shard_runner(runner: Runner, mesh) -> Runner:
+    """The runner placed as `runner_shardings` says."""
+    return jax.tree.map(jax.device_put, runner, runner_shardings(runner, mesh))
 
 
 def data_mesh(num_devices: int | None = None):

@@ -118,27 +118,49 @@ class Checkpoints:
         return step, runner, {k: v.item() for k, v in tree["host"].items()}
 
 
-def prepare_out_dir(cfg: TrainConfig) -> Path:
+def check_out_dir(cfg: TrainConfig):
+    """What preparing cfg.out_dir would write, decided without writing: None for a new run directory, else the
+    config.json of the resumed run as this resume sets it. UserError if the directory holds a run and resume
+    is off, or a run of another config."""
     out = Path(cfg.out_dir)
     conf = out / "config.json"
-    updated = None
-    if conf.exists():
-        if not cfg.resume:
-            raise UserError(f"out_dir {out} already holds a run (config.json); pass resume=true to continue it or "
-                            f"choose another out_dir")
-        try:
-            old = from_saved(json.loads(conf.read_text()))
-        except json.JSONDecodeError:
-            raise UserError(f"{conf} is not valid JSON: cannot resume from it")
-        new = to_dict(cfg)
-        diff = sorted(k for k in new if k not in RUN_INDEPENDENT and old.get(k) != new[k])
-        if diff:
-            changes = ", ".join(f"{k}: {old.get(k)!r} -> {new[k]!r}" for k in diff)
-            raise UserError(f"checkpoint in {out} is from a different config ({changes})")
-        # The run-independent keys as this resume sets them (a raised total_episodes says how long the run
-        # now is), so that config.json keeps describing the run; resume itself stays as first recorded.
-        new["resume"] = old.get("resume", False)
-        updated = new if new != old else None
+    if not conf.exists():
+        return None
+    if not cfg.resume:
+        raise UserError(f"out_dir {out} already holds a run (config.json); pass resume=true to continue it or "
+                        f"choose another out_dir")
+    try:
+        old = from_saved(json.loads(conf.read_text()))
+    except json.JSONDecodeError:
+        raise UserError(f"{conf} is not valid JSON: cannot resume from it")
+    new = to_dict(cfg)
+    diff = sorted(k for k in new if k not in RUN_INDEPENDENT and old.get(k) != new[k])
+    if diff:
+        changes = ", ".join(f"{k}: {old.get(k)!r} -> {new[k]!r}" for k in diff)
+        raise UserError(f"checkpoint in {out} is from a different config ({changes})")
+    # The run-independent keys as this resume sets them (a raised total_episodes says how long the run
+    # now is), so that config.json keeps describing the run; resume itself stays as first recorded.
+    new["resume"] = old.get("resume", False)
+    return new
+
+
+def check_writable(out: Path):
+    """UserError unless `out` can be created and written: a directory made and removed at once in its nearest
+    existing ancestor (permission bits say nothing to root or of /proc), nothing left behind."""
+    import tempfile
+
+    probe = out
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise UserError(f"out_dir {out} is not writable: {probe} is not a directory")
+    try:
+        os.rmdir(tempfile.mkdtemp(dir=probe, prefix=".zson_write_test"))
+    except OSError as e:
+        raise UserError(f"out_dir {out} is not writable: {e.strerror}")
+
+
+def writable(out: Path):
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".write_test"
@@ -146,9 +168,17 @@ def prepare_out_dir(cfg: TrainConfig) -> Path:
         probe.unlink()
     except OSError as e:
         raise UserError(f"out_dir {out} is not writable: {e.strerror}")
-    if updated is not None:  # only set when resuming an existing run
-        atomic_write(conf, json.dumps(updated, indent=1))
-    if not conf.exists():
+
+
+def prepare_out_dir(cfg: TrainConfig, resumed=False) -> Path:
+    """Create or update cfg.out_dir's config.json and versions.json (`resumed`: what check_out_dir said)."""
+    out = Path(cfg.out_dir)
+    conf = out / "config.json"
+    resumed = check_out_dir(cfg) if resumed is False else resumed
+    writable(out)
+    if resumed is not None:
+        atomic_write(conf, json.dumps(resumed, indent=1))
+    else:
         atomic_write(conf, json.dumps(to_dict(cfg), indent=1))
         atomic_write(out / "versions.json", json.dumps(versions(), indent=1))
     return out

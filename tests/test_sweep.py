@@ -1,0 +1,110 @@
+"""`python -m zson_jax.sweep`: members equal the runs made alone, a SIGKILLed sweep resumes to the same files,
+an ablation sweep runs as one program per code path, and bad input gets one line and exit 2."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from test_cli import TINY, assert_user_error, call, run
+
+from zson_jax import sweep
+
+REF = Path(__file__).parent / "data" / "sweep_reference"  # tests/data/make_sweep_reference.sh makes it
+# checkpoint_every does not change what a run computes (the references were made with 2): fewer saves, a faster test
+ARGS = [*(a for a in TINY if not a.startswith("checkpoint_every=")), "checkpoint_every=20", "total_episodes=400",
+        "seed=0,1", "lr=7e-4,1e-3"]
+NAMES = ("seed=0,lr=7e-4", "seed=0,lr=1e-3", "seed=1,lr=7e-4", "seed=1,lr=1e-3")
+
+
+def test_sigkilled_2x2_sweep_resumes_to_the_uninterrupted_files_and_equals_runs_alone(tmp_path):
+    out = tmp_path / "sw"
+    p = subprocess.Popen([sys.executable, "-m", "zson_jax.sweep", *ARGS, f"out_dir={out}"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ck = out / NAMES[0] / "checkpoints"
+    deadline = time.time() + 240
+    while time.time() < deadline and not (ck.exists() and any(c.name.isdigit() and int(c.name) >= 40
+                                                             for c in ck.iterdir())):
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert not any((out / n / "eval.json").exists() for n in NAMES), "the sweep finished before it could be killed"
+    r = call("zson_jax.sweep", *ARGS, f"out_dir={out}", "resume=true")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "resumed from checkpoint" in r.stderr
+    listing = json.loads((out / "sweep.json").read_text())
+    assert [m["name"] for m in listing["members"]] == list(NAMES) and len(listing["programs"]) == 1
+    for n in NAMES:
+        for f in ("metrics.jsonl", "eval.json", "eval_random.json"):  # as the uninterrupted sweep wrote them
+            assert (out / n / f).read_bytes() == (REF / "sweep" / n / f).read_bytes(), (n, f)
+        # and the evaluation equals that of the same settings run alone with `python -m zson_jax.train`
+        assert (out / n / "eval.json").read_bytes() == (REF / "single" / n / "eval.json").read_bytes(), n
+        cfg = json.loads((out / n / "config.json").read_text())
+        assert cfg["out_dir"] == str(out / n) and cfg["total_episodes"] == 400
+    # a second sweep into the same directory without resume is refused, nothing touched
+    assert_user_error(call("zson_jax.sweep", *ARGS, f"out_dir={out}"), "already holds a sweep")
+
+
+def test_ablation_sweep_runs_four_programs_of_three_seeds(tmp_path):
+    out = tmp_path / "abl"
+    r = call("zson_jax.sweep", "split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2",
+            "eval_episodes_per_room=1", "total_episodes=8", "matmul_dtype=float32",
+            "self_attention=true,false", "partial_reward=true,false", "seed=0,1,2", f"out_dir={out}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    listing = json.loads((out / "sweep.json").read_text())
+    assert len(listing["members"]) == 12 and [len(p["members"]) for p in listing["programs"]] == [3, 3, 3, 3]
+    assert "4 program(s)" in r.stdout
+    for m in listing["members"]:
+        d = out / m["dir"]
+        cfg = json.loads((d / "config.json").read_text())
+        assert {k: str(cfg[k]).lower() for k in ("self_attention", "partial_reward", "seed")} == m["settings"]
+        assert json.loads((d / "eval.json").read_text())["model"] == "ssnet"
+        assert (d / "metrics.jsonl").read_text().strip() and (d / "checkpoints").is_dir()
+    # a member is a run directory like any other: the evaluator reads it unchanged
+    member = out / listing["members"][-1]["dir"]
+    before = (member / "eval.json").read_bytes()
+    r = call("zson_jax.evaluate", f"run_dir={member}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (member / "eval.json").read_bytes() == before
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["seed=0,1", "lr=1e-3,"], "lr='1e-3,': an empty value in the list"),
+    (["seed=0,1,0"], "seed='0,1,0': the value '0' is repeated"),
+    (["seed=0,1", "out_dir=a,b"], "out_dir takes one value, not a list"),
+    (["seed=0,1", "resume=true,false"], "resume takes one value, not a list"),
+    (["seed=0,1", "lrr=1e-3,3e-3"], "unknown key 'lrr' (did you mean: lr"),
+    (["lr=1e-3"], "nothing to sweep"),
+    (["seed=0,1", "lr=1e-3,0.001"], "are the same run"),
+    (["seed=0,1", "num_envs=4,x"], "num_envs='x': expected a value of type int"),
+    (["seed=0,1", "model=ssnet,random"], "model=random has no parameters to train"),
+    (["seed=0,1", "seed=2"], "key 'seed' is given twice"),
+    (["seed=0,1", "devices=2"], "a sweep runs on one device"),
+])
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, args, msg):
+    out = tmp_path / "bad"
+    assert sweep.main([*args, f"out_dir={out}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and msg in err[0], err
+    assert not out.exists()
+
+
+def test_custom_splits_in_a_sweep_use_semicolons():
+    assert sweep.split_values("split", "Toaster,Laptop") == ["Toaster,Laptop"]
+    assert sweep.split_values("split", "Toaster,Laptop;Pillow") == ["Toaster,Laptop", "Pillow"]
+    assert sweep.split_values("split", "18_4,14_8") == ["18_4", "14_8"]
+    _, members = sweep.parse(["split=Toaster,Laptop;18_4", "out_dir=x"])
+    assert [m.name for m in members] == ["split=Toaster,Laptop", "split=18_4"]
+    groups = sweep.programs(sweep.parse(["seed=0,1", "num_envs=4,8", "lr=1e-3,2e-3"])[1])
+    assert [len(g) for g in groups] == [4, 4]  # num_envs fixes shapes: two programs of four vmapped members
+
+
+def test_memory_refusal_before_anything_is_written(tmp_path):
+    out = tmp_path / "huge"
+    assert_user_error(call("zson_jax.train", "num_envs=2000000", f"out_dir={out}"), "needs about")
+    assert not out.exists()
+    assert_user_error(call("zson_jax.sweep", "num_envs=2000000", "seed=0,1", f"out_dir={out}"), "needs about")
+    assert not out.exists()

@@ -1,0 +1,307 @@
+"""The training loop over run directories: one run (`python -m zson_jax.train`), or a group of sweep members
+that differ only in traced settings, vmapped in one compiled program (`python -m zson_jax.sweep`).
+
+Each member keeps the files of a single run in its own directory (config.json, versions.json, metrics.jsonl,
+timing.jsonl, checkpoints/, episodes.json, eval.json, eval_random.json). The members of a group advance in
+lockstep, one compiled call of `updates_per_call` updates at a time; a member that has reached its
+total_episodes (or failed with a NaN) keeps its state while the others go on, so that it stops after the
+same number of updates as it would alone. Checkpoints of the members still training are taken at the same
+update counts, so a killed group resumes from the last update count that all of them saved.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from zson_jax import evaluation as EV
+from zson_jax import learning as Lr
+from zson_jax.config import TrainConfig
+from zson_jax.errors import UserError
+from zson_jax.run import Checkpoints, Experiment, atomic_write, hparams
+
+HOST_KEYS = ("updates", "episodes", "env_steps")
+
+
+def chunk_record(m: dict, host: dict) -> dict:
+    """One metrics.jsonl line from a chunk's summed metrics (all values deterministic)."""
+    u = float(m["updates"])
+    ep = max(float(m["episodes"]), 1.0)
+    return {"update": int(host["updates"]), "episodes": int(host["episodes"]), "env_steps": int(host["env_steps"]),
+            "train_SR": round(100 * float(m["successes"]) / ep, 4), "train_SPL": round(100 * float(m["spl"]) / ep, 4),
+            "train_ep_len": round(float(m["length"]) / ep, 4),
+            "reward_per_step": round(float(m["reward"]) / float(m["steps"]), 6),
+            **{k: round(float(m[k]) / u, 6) for k in ("loss", "policy_loss", "value_loss", "entropy", "grad_norm")}}
+
+
+def available_memory() -> int:
+    """Bytes this process may still allocate: MemAvailable of /proc/meminfo (Linux), else the physical memory."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    import os
+
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+@dataclasses.dataclass
+class Program:
+    """A group's compiled update call and what it needs (built before anything is allocated or written)."""
+
+    ex: Experiment
+    cfgs: list[TrainConfig]
+    vmapped: bool
+    keys: jax.Array
+    hp: Lr.HParams
+    init: object
+    chunk: object  # the compiled `chunk`
+    memory_bytes: int  # XLA's count of the call's arguments, results and temporaries
+    compile_s: float
+
+
+def compile_program(cfgs: list[TrainConfig], vmapped: bool, ex: Experiment | None = None) -> Program:
+    """Build the experiment and compile its update call from the shapes alone (`jax.eval_shape`), so that the
+    memory it needs is known before a byte of the runner exists."""
+    ex = ex or Experiment(cfgs[0])
+    if vmapped:
+        keys = jnp.stack([jax.random.PRNGKey(c.seed) for c in cfgs])
+        hp = jax.tree.map(lambda *x: jnp.stack(x), *[hparams(c) for c in cfgs])
+        init = jax.jit(jax.vmap(ex.init, in_axes=(0, 0, None)))
+        chunk = jax.jit(jax.vmap(ex.chunk, in_axes=(0, 0, None)))
+    else:
+        keys, hp = jax.random.PRNGKey(cfgs[0].seed), ex.hp
+        init, chunk = jax.jit(ex.init), jax.jit(ex.chunk)
+    shapes = jax.eval_shape(init, keys, hp, ex.env_params)
+    if ex.cfg.devices != 1:  # compiled for the sharded layout the run will use
+        shardings = Lr.runner_shardings(shapes, Lr.data_mesh(ex.cfg.devices or None))
+        shapes = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, shardings)
+    t0 = time.perf_counter()
+    compiled = chunk.lower(shapes, hp, ex.env_params).compile()
+    mem = compiled.memory_analysis()
+    need = (mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
+            - mem.alias_size_in_bytes) if mem is not None else 0
+    return Program(ex, list(cfgs), vmapped, keys, hp, init, compiled, int(need), time.perf_counter() - t0)
+
+
+def check_memory(need: int, what: str):
+    have = available_memory()
+    if need > have:
+        raise UserError(f"{what} needs about {need / 2**30:.1f} GiB (XLA's count of the training call), more than "
+                        f"the {have / 2**30:.1f} GiB available; lower num_envs or rollout_steps")
+
+
+class Member:
+    """The host side of one run directory: counters, files, checkpoints."""
+
+    def __init__(self, cfg: TrainConfig, out: Path):
+        self.cfg, self.out = cfg, out
+        self.ckpt = Checkpoints(out / "checkpoints")
+        self.metrics_path = out / "metrics.jsonl"
+        self.host = {k: 0 for k in HOST_KEYS}
+        self.failed = None  # the error line of a NaN
+
+    @property
+    def active(self) -> bool:
+        return self.failed is None and self.host["episodes"] < self.cfg.total_episodes
+
+    def truncate_metrics(self):
+        lines = self.metrics_path.read_text().splitlines() if self.metrics_path.exists() else []
+        kept = [ln for ln in lines if ln.strip() and json.loads(ln)["update"] <= self.host["updates"]]
+        atomic_write(self.metrics_path, "".join(ln + "\n" for ln in kept))  # drop lines past the checkpoint
+
+
+def _take(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *x: jnp.stack(x), *trees)
+
+
+def _finite(m, params, vmapped):
+    """Per member: the chunk's loss and gradient norm and all parameters finite."""
+    ok = np.isfinite(np.asarray(m["loss"])) & np.isfinite(np.asarray(m["grad_norm"]))
+    axes = (lambda x: tuple(range(1, x.ndim))) if vmapped else (lambda x: None)
+    for x in jax.tree.leaves(params):
+        ok &= np.asarray(jnp.all(jnp.isfinite(x), axis=axes(x)))
+    return np.atleast_1d(ok)
+
+
+@jax.jit
+def _keep(active, new, old):
+    """Per member (leading axis), the new state where it is still training, else its old one."""
+    return jax.tree.map(lambda a, b: jnp.where(active.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
+def train(prog: Program, outs: list[Path], bar=None, label_of=None) -> dict:
+    """Train the program's members into `outs` (directories already prepared), evaluate them, write their files.
+    Returns {"interrupted": bool, "results": [eval dict per member], "failed": [error line or None]}."""
+    ex, vmapped = prog.ex, prog.vmapped
+    members = [Member(c, o) for c, o in zip(prog.cfgs, outs)]
+    runner = prog.init(prog.keys, prog.hp, ex.env_params)
+    if ex.cfg.devices != 1:  # data parallelism over a `data` mesh axis (see learning.shard_runner)
+        runner = Lr.shard_runner(runner, Lr.data_mesh(ex.cfg.devices or None))
+    runner = _resume(members, runner, vmapped, ex)
+    episodes = ex.episodes()
+    for mb in members:
+        EV.save_episodes(mb.out / "episodes.json", episodes)
+
+    def progress():
+        return sum(min(mb.host["episodes"], mb.cfg.total_episodes) for mb in members)
+
+    own_bar = bar is None
+    if own_bar:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(mb.cfg.total_episodes for mb in members), initial=progress(), unit="ep",
+                   dynamic_ncols=True, disable=None)
+    else:
+        bar.update(progress())  # what the resumed members had done
+    seen = progress()
+    for mb in members:
+        ev = mb.cfg.eval_every
+        mb.next_eval = (mb.host["episodes"] // ev + 1) * ev if ev else math.inf
+        mb.last_ckpt = mb.host["updates"]
+    interrupted = False
+
+    def on_sigint(*_):
+        nonlocal interrupted
+        interrupted = True
+
+    old_handler = signal.signal(signal.SIGINT, on_sigint)
+    files = [(open(mb.metrics_path, "a"), open(mb.out / "timing.jsonl", "a")) for mb in members]
+    try:
+        while any(mb.active for mb in members) and not interrupted:
+            active = np.array([mb.active for mb in members])
+            t = time.perf_counter()
+            new_runner, m = prog.chunk(runner, prog.hp, ex.env_params)
+            m = jax.device_get(m)
+            dt = time.perf_counter() - t
+            ok = _finite(m, new_runner.params, vmapped)
+            for i, mb in enumerate(members):
+                if not active[i]:
+                    continue
+                mi = _take(m, i) if vmapped else m
+                if not ok[i]:
+                    if mb.ckpt.latest() is None:
+                        mb.ckpt.save(mb.host["updates"], _take(runner, i) if vmapped else runner, mb.host)
+                    mb.failed = (f"NaN or inf in training at update {mb.host['updates'] + 1}.."
+                                 f"{mb.host['updates'] + int(mi['updates'])}; stopped, the last good checkpoint "
+                                 f"({mb.ckpt.latest()}) is kept")
+                    if not vmapped:
+                        raise UserError(mb.failed)
+                    print(f"{mb.out}: {mb.failed}", file=sys.stderr)
+                    active[i] = False
+            if vmapped:
+                runner = _keep(jnp.asarray(active), new_runner, runner)
+            else:
+                runner = new_runner
+            for i, mb in enumerate(members):
+                if not active[i]:
+                    continue
+                mi = _take(m, i) if vmapped else m
+                mb.host = {"updates": mb.host["updates"] + int(mi["updates"]),
+                           "episodes": mb.host["episodes"] + int(mi["episodes"]),
+                           "env_steps": mb.host["env_steps"] + int(mi["steps"])}
+                rec = chunk_record(mi, mb.host)
+                state = _take(runner, i) if vmapped else runner
+                if mb.host["episodes"] >= mb.next_eval:
+                    res = ex.evaluate(state.params, episodes, seed=mb.cfg.eval_seed)
+                    rec["eval"] = {g: res[g]["L>=1"] if res[g] else None for g in EV.GROUPS}
+                    mb.next_eval += mb.cfg.eval_every
+                mf, tf = files[i]
+                mf.write(json.dumps(rec) + "\n")
+                mf.flush()
+                tf.write(json.dumps({"update": mb.host["updates"], "seconds": round(dt, 4),
+                                     "env_sps": round(float(mi["steps"]) / dt, 1)}) + "\n")
+                tf.flush()
+                # A member that has just finished checkpoints now, so that a resume knows it is done.
+                if mb.host["updates"] - mb.last_ckpt >= mb.cfg.checkpoint_every or not mb.active:
+                    mb.ckpt.save(mb.host["updates"], state, mb.host)
+                    mb.last_ckpt = mb.host["updates"]
+            bar.update(progress() - seen)
+            seen = progress()
+            steps = float(np.sum(np.asarray(m["steps"])[active])) if vmapped else float(m["steps"])
+            post = {"sps": f"{steps / dt:,.0f}"}
+            if not vmapped:
+                post.update(SR=f"{rec['train_SR']:.1f}%", len=f"{rec['train_ep_len']:.1f}")
+            bar.set_postfix(refresh=False, **post)
+        if own_bar:
+            bar.close()
+        for i, mb in enumerate(members):
+            if mb.failed is None and mb.ckpt.latest() != mb.host["updates"]:
+                mb.ckpt.save(mb.host["updates"], _take(runner, i) if vmapped else runner, mb.host)
+    finally:
+        signal.signal(signal.SIGINT, old_handler)
+        for mf, tf in files:
+            mf.close()
+            tf.close()
+    if interrupted:
+        return {"interrupted": True, "members": members}
+    from zson_jax.errors import exit_on_sigint
+
+    exit_on_sigint("interrupted during the final evaluation: the checkpoints are saved; rerun with resume=true "
+                   "to evaluate")
+    print(f"compile {prog.compile_s:.1f} s; evaluating on the 40 test scenes ...", file=sys.stderr)
+    rnd = ex.evaluate({}, episodes, seed=ex.cfg.eval_seed, model="random")  # the same for every member
+    results = []
+    for i, mb in enumerate(members):
+        if mb.failed:
+            results.append(None)
+            continue
+        res = ex.evaluate((_take(runner, i) if vmapped else runner).params, episodes, seed=mb.cfg.eval_seed)
+        atomic_write(mb.out / "eval.json", json.dumps(res, indent=1))
+        atomic_write(mb.out / "eval_random.json", json.dumps(rnd, indent=1))
+        results.append(res)
+    return {"interrupted": False, "members": members, "results": results, "random": rnd}
+
+
+def _resume(members: list[Member], runner, vmapped: bool, ex: Experiment):
+    """Restore each member from its checkpoints; those still training from the last update count that all of
+    them saved (a kill between two members' saves leaves some a checkpoint ahead), or all from the start if one
+    of them has none yet. Metrics past the restored update are dropped."""
+    host0 = {k: 0 for k in HOST_KEYS}
+    templates = [_take(runner, i) if vmapped else runner for i in range(len(members))]
+    states, steps = list(templates), [None] * len(members)
+    for i, mb in enumerate(members):
+        if mb.cfg.resume and mb.ckpt.latest() is not None:
+            steps[i], states[i], mb.host = mb.ckpt.restore(templates[i], host0)
+    training = [i for i, mb in enumerate(members) if mb.active]
+    if any(steps[i] is None for i in training):
+        common = None
+    else:
+        common = min((steps[i] for i in training), default=None)
+    for i in training:
+        if steps[i] != common:
+            mb = members[i]
+            if common is None:
+                steps[i], states[i], mb.host = None, templates[i], dict(host0)
+            else:
+                steps[i], states[i], mb.host = members[i].ckpt.restore(templates[i], host0, common)
+    for i, mb in enumerate(members):
+        if steps[i] is not None:
+            mb.truncate_metrics()
+            where = f" in {mb.out}" if len(members) > 1 else ""
+            print(f"resumed from checkpoint {steps[i]} ({mb.host['episodes']} episodes){where}", file=sys.stderr)
+        elif mb.metrics_path.exists():
+            mb.metrics_path.unlink()
+    if all(s is None for s in steps):
+        return runner
+    runner = _stack(states) if vmapped else states[0]
+    if ex.cfg.devices != 1:
+        runner = Lr.shard_runner(runner, Lr.data_mesh(ex.cfg.devices or None))
+    return runner
+def peak_rss_gib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
