@@ -38,7 +38,7 @@ class Experiment:
     """What a config builds: the split, the model's spec, the bank's device arrays, the static config and (for a
     trainable model) the train functions."""
 
-    def __init__(self, cfg: TrainConfig, bank_info=None):
+    def __init__(self, cfg: TrainConfig, bank_info=None, params_cache: dict | None = None):
         self.cfg = cfg
         self.split = parse_split(cfg.split)
         self.spec = models.get(cfg.model)
@@ -46,8 +46,14 @@ class Experiment:
         # A sharded run builds observations with XLA: GSPMD cannot split the kernel's batch and would gather it.
         observe = "xla" if cfg.observe == "auto" and cfg.devices != 1 else cfg.observe
         self.env_cfg = E.EnvConfig(num_rows=len(self.split.rows), partial_reward=cfg.partial_reward, observe=observe)
-        self.env_params = E.make_params(self.bank, self.split, cfg.partial_reward_scale, cfg.glove or None,
-                                        tables=self.spec.tables)
+        # params_cache: experiments built one after another (a sweep's programs) share the arrays of a split;
+        # partial_reward_scale is traced (HParams), so the arrays' own copy of it is never read in training.
+        key = (self.split.name, tuple(self.split.unseen), cfg.glove, self.spec.tables, cfg.partial_reward_scale)
+        cache = {} if params_cache is None else params_cache
+        if key not in cache:
+            cache[key] = E.make_params(self.bank, self.split, cfg.partial_reward_scale, cfg.glove or None,
+                                       tables=self.spec.tables)
+        self.env_params = cache[key]
         self.static = static_config(cfg, self.env_cfg)
         self.hp = hparams(cfg)
         if self.spec.trainable:

@@ -174,9 +174,10 @@ def run(argv: list[str]) -> int:
     print(f"sweep of {len(members)} members into {out}, {len(groups)} program(s), one after another:")
     bank_info = load_bank()
     gflops = matmul_gflops(1024, 2)
-    progs, need, secs = [], 0, 0.0
+    progs, need, secs, shared = [], 0, 0.0, {}
     for g, group in enumerate(groups):
-        prog = compile_program([mb.cfg for mb in group], vmapped=True, ex=Experiment(group[0].cfg, bank_info))
+        ex = Experiment(group[0].cfg, bank_info, shared)  # programs of one split share its device arrays
+        prog = compile_program([mb.cfg for mb in group], vmapped=True, ex=ex)
         est = estimate_seconds(prog, group, gflops)
         print(f"  program {g + 1}: {describe(group)}\n    memory of its training call {prog.memory_bytes / 2**30:.2f} "
               f"GiB, about {est / 60:.0f} min (rough: {ASSUMED_EPISODE_STEPS} steps per episode, counted FLOPs)",
@@ -212,8 +213,7 @@ def run(argv: list[str]) -> int:
                 failed.append(f"{mb.name} ({state.failed})")
             else:
                 rows[mb.name] = r
-        rows.setdefault(f"Random (program {groups.index(group) + 1})", res["random"])
-        del prog
+        rows.setdefault(f"Random ({group[0].cfg.split}, same evaluator)", res["random"])
     bar.close()
     print(EV.table(rows, members[0].cfg.split if len({mb.cfg.split for mb in members}) == 1 else "", paper=()))
     if failed:

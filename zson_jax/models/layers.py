@@ -65,8 +65,30 @@ def xavier_uniform(gain=1.0):
     return nn.initializers.variance_scaling(gain ** 2, "fan_avg", "uniform")
 
 
+def rows_independent(fn):
+    """`fn` over arrays whose leading axis indexes independent rows (environments). Under vmap (a sweep's
+    members) the new axis is merged into that one, so that fn runs unchanged on (members x B, ...) arrays:
+    the batched products of the attention with two batch axes ran 1.4x slower on XLA:CPU than with one, and
+    the merged form computes each row as the unbatched one does (a member's bits do not depend on the others)."""
+    f = jax.custom_batching.custom_vmap(fn)
+
+    @f.def_vmap
+    def rule(axis_size, in_batched, *args):
+        args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip(args, in_batched)]
+        out = f(*[a.reshape((-1,) + a.shape[2:]) for a in args])
+        out = jax.tree.map(lambda o: o.reshape((axis_size, -1) + o.shape[1:]), out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return f
+
+
 def _attention_weights(q, k):
     return jax.nn.softmax(jnp.einsum("bnd,bmd->bnm", q, k), axis=-1)
+
+
+@rows_independent
+def _attend(q, k, v):
+    return jnp.einsum("bnm,bmd->bnd", _attention_weights(q, k), v)
 
 
 @jax.custom_vjp
@@ -75,7 +97,7 @@ def attend(q, k, v):
     keeping them for every rollout step (that store, its zero fill and its reads were an eighth of a training
     step, and most of its memory), and takes the transposed products through explicit transposes (5% faster
     on XLA:CPU than contracting over the major axis). Attention as a whole is 1.5x faster."""
-    return jnp.einsum("bnm,bmd->bnd", _attention_weights(q, k), v)
+    return _attend(q, k, v)
 
 
 def _attend_fwd(q, k, v):
@@ -83,8 +105,8 @@ def _attend_fwd(q, k, v):
     return y, (q, k, v, y)
 
 
-def _attend_bwd(res, dy):
-    q, k, v, y = res
+@rows_independent
+def _attend_grads(q, k, v, y, dy):
     p = _attention_weights(q, k)
     dp = jnp.einsum("bnd,bmd->bnm", dy, v)
     ds = p * (dp - (dy * y).sum(-1, keepdims=True))  # softmax backward; sum_m p dp = dy . y
@@ -92,6 +114,10 @@ def _attend_bwd(res, dy):
     dk = jnp.einsum("bmn,bnd->bmd", ds.transpose(0, 2, 1), q)
     dv = jnp.einsum("bmn,bnd->bmd", p.transpose(0, 2, 1), dy)
     return dq, dk, dv
+
+
+def _attend_bwd(res, dy):
+    return _attend_grads(*res, dy)
 
 
 attend.defvjp(_attend_fwd, _attend_bwd)
