@@ -6,27 +6,17 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 
 import jax
 import numpy as np
 
+from zson_jax.bench import best_time
 from zson_jax.config import TrainConfig
 from zson_jax.loop import compile_program
 
 SEEDS = (0, 1, 2)
 UPDATES = 10  # updates per timed call
 REPEATS = 3
-
-
-def best_time(fn, *args):
-    jax.block_until_ready(fn(*args))  # warm-up
-    best = float("inf")
-    for _ in range(REPEATS):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def main(sizes):
@@ -38,8 +28,8 @@ def main(sizes):
         r3 = vm.init(vm.keys, vm.hp, ep)
         r1 = [p.init(p.keys, p.hp, ep) for p in ones]
         steps = n * cfgs[0].rollout_steps * UPDATES
-        t3 = best_time(vm.chunk, r3, vm.hp, ep)
-        t1 = sum(best_time(p.chunk, r, p.hp, ep) for p, r in zip(ones, r1))
+        t3 = best_time(vm.chunk, r3, vm.hp, ep, repeats=REPEATS)
+        t1 = sum(best_time(p.chunk, r, p.hp, ep, repeats=REPEATS) for p, r in zip(ones, r1))
         # drift after 100 updates from the same start: parameters and the summed metrics of the last call
         for _ in range(100 // UPDATES):
             r3, m3 = vm.chunk(r3, vm.hp, ep)

@@ -100,6 +100,16 @@ def read_run(d: Path):
 REFERENCE = Path(__file__).parent / "data"
 
 
+def kill_after_checkpoint(p: subprocess.Popen, ck: Path, step: int, timeout=240):
+    """SIGKILL the process `p` as soon as its checkpoint directory `ck` holds a step >= `step`."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and not (ck.exists() and any(c.name.isdigit() and int(c.name) >= step
+                                                             for c in ck.iterdir())):
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+
+
 def assert_matches_reference(d: Path, name: str):
     """A run's outputs equal, byte for byte, those of the same command at ee98d58 (before the model
     interface): SSNet's recorded runs stay what they were."""
@@ -194,12 +204,7 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "zson_jax.train", *args, f"out_dir={killed}"],
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ck = killed / "checkpoints"
-    deadline = time.time() + 240
-    while time.time() < deadline and not (ck.exists() and any(c.name.isdigit() and int(c.name) >= 40
-                                                             for c in ck.iterdir())):
-        time.sleep(0.05)
-    p.send_signal(signal.SIGKILL)
-    p.wait()
+    kill_after_checkpoint(p, ck, 40)
     assert not (killed / "eval.json").exists(), "the run finished before it could be killed"
     # as if the kill had also hit a checkpoint write: orbax's unfinished directory must be ignored
     half = ck / "9998.orbax-checkpoint-tmp-1"

@@ -2,14 +2,12 @@
 an ablation sweep runs as one program per code path, and bad input gets one line and exit 2."""
 
 import json
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-from test_cli import TINY, assert_user_error, call, run
+from test_cli import TINY, assert_user_error, call, kill_after_checkpoint, run
 
 from zson_jax import sweep
 
@@ -24,13 +22,7 @@ def test_sigkilled_2x2_sweep_resumes_to_the_uninterrupted_files_and_equals_runs_
     out = tmp_path / "sw"
     p = subprocess.Popen([sys.executable, "-m", "zson_jax.sweep", *ARGS, f"out_dir={out}"],
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    ck = out / NAMES[0] / "checkpoints"
-    deadline = time.time() + 240
-    while time.time() < deadline and not (ck.exists() and any(c.name.isdigit() and int(c.name) >= 40
-                                                             for c in ck.iterdir())):
-        time.sleep(0.05)
-    p.send_signal(signal.SIGKILL)
-    p.wait()
+    kill_after_checkpoint(p, out / NAMES[0] / "checkpoints", 40)
     assert not any((out / n / "eval.json").exists() for n in NAMES), "the sweep finished before it could be killed"
     r = call("zson_jax.sweep", *ARGS, f"out_dir={out}", "resume=true")
     assert r.returncode == 0, r.stderr[-3000:]
@@ -50,10 +42,19 @@ def test_sigkilled_2x2_sweep_resumes_to_the_uninterrupted_files_and_equals_runs_
 
 def test_ablation_sweep_runs_four_programs_of_three_seeds(tmp_path):
     out = tmp_path / "abl"
-    r = call("zson_jax.sweep", "split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2",
-            "eval_episodes_per_room=1", "total_episodes=8", "matmul_dtype=float32",
-            "self_attention=true,false", "partial_reward=true,false", "seed=0,1,2", f"out_dir={out}")
+    args = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "eval_episodes_per_room=1",
+            "matmul_dtype=float32", "self_attention=true,false", "partial_reward=true,false", "seed=0,1,2",
+            f"out_dir={out}"]
+    r = call("zson_jax.sweep", *args, "total_episodes=8")
     assert r.returncode == 0, r.stderr[-3000:]
+    lines = {p: len((p / "metrics.jsonl").read_text().splitlines()) for p in out.iterdir() if p.is_dir()}
+    # a finished sweep extended: every member continues from its last checkpoint to the raised length
+    r = call("zson_jax.sweep", *args, "total_episodes=16", "resume=true")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stderr.count("resumed from checkpoint") == 12
+    for p, n in lines.items():
+        assert len((p / "metrics.jsonl").read_text().splitlines()) > n
+        assert json.loads((p / "config.json").read_text())["total_episodes"] == 16
     listing = json.loads((out / "sweep.json").read_text())
     assert len(listing["members"]) == 12 and [len(p["members"]) for p in listing["programs"]] == [3, 3, 3, 3]
     assert "4 program(s)" in r.stdout

@@ -44,17 +44,22 @@ class BenchConfig:
     observe: str = TrainConfig.observe
 
 
-def timed(fn, *args, repeats=3):
-    t = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t
-    jax.block_until_ready(compiled(*args))  # warm-up
+def best_time(compiled, *args, repeats=3) -> float:
+    """The fastest of `repeats` calls after a warm-up call, in seconds."""
+    jax.block_until_ready(compiled(*args))
     best = float("inf")
     for _ in range(repeats):
         t = time.perf_counter()
         jax.block_until_ready(compiled(*args))
         best = min(best, time.perf_counter() - t)
-    return compiled, compile_s, best
+    return best
+
+
+def timed(fn, *args, repeats=3):
+    t = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t
+    return compiled, compile_s, best_time(compiled, *args, repeats=repeats)
 
 
 def matmul_gflops(n: int, repeats: int, dtype=jnp.float32) -> float:

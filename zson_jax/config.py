@@ -63,17 +63,24 @@ def from_saved(saved: dict) -> dict:
 RUN_INDEPENDENT = {"out_dir", "resume", "eval_every", "checkpoint_every", "total_episodes", "observe"}
 
 
-def parse_overrides(cls, argv: list[str]):
-    """`key=value` strings -> a validated instance of the dataclass `cls`; UserError on any mistake."""
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    pairs = {}
+def key_values(cls, argv: list[str]) -> list[tuple[str, str]]:
+    """`key=value` strings -> (key, value) pairs, every key a field of the dataclass `cls` (UserError if not)."""
+    fields = {f.name for f in dataclasses.fields(cls)}
+    out = []
     for arg in argv:
         if "=" not in arg:
             raise UserError(f"argument {arg!r} is not key=value" + closest(arg, fields))
         k, v = arg.split("=", 1)
         if k not in fields:
             raise UserError(f"unknown key {k!r}" + closest(k, fields))
-        pairs[k] = v
+        out.append((k, v))
+    return out
+
+
+def parse_overrides(cls, argv: list[str]):
+    """`key=value` strings -> a validated instance of the dataclass `cls`; UserError on any mistake."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    pairs = dict(key_values(cls, argv))
     base = OmegaConf.structured(cls)
     preset = pairs.get("preset", "")
     if preset:

@@ -22,14 +22,14 @@ import os
 import sys
 from pathlib import Path
 
-from zson_jax.errors import UserError, cli, closest, exit_on_sigint
+from zson_jax.errors import UserError, cli, exit_on_sigint
 
 EARLY_INTERRUPT = "interrupted before the first update (nothing to checkpoint); rerun with resume=true"
 if __name__ == "__main__":
     exit_on_sigint(EARLY_INTERRUPT)
 
 from zson_jax import evaluation as EV  # noqa: E402
-from zson_jax.config import TrainConfig, parse_overrides, to_dict  # noqa: E402
+from zson_jax.config import TrainConfig, key_values, parse_overrides, to_dict  # noqa: E402
 from zson_jax.vocab import SPLITS  # noqa: E402
 
 TRACED = ("seed", "lr", "entropy_coef", "value_coef", "gamma", "gae_tau", "partial_reward_scale")
@@ -66,16 +66,10 @@ def split_values(key: str, text: str) -> list[str]:
 def parse(argv: list[str]) -> tuple[dict, list[Member]]:
     """`key=value|v1,v2` arguments -> (the sweep's own settings, its members), every member validated as a
     train config; UserError (nothing written) on any mistake."""
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
     lists: dict[str, list[str]] = {}
     own = {"out_dir": "runs/sweep", "resume": "false"}
     given = set()
-    for arg in argv:
-        if "=" not in arg:
-            raise UserError(f"argument {arg!r} is not key=value" + closest(arg, fields))
-        k, v = arg.split("=", 1)
-        if k not in fields:
-            raise UserError(f"unknown key {k!r}" + closest(k, fields))
+    for k, v in key_values(TrainConfig, argv):
         if k in given:
             raise UserError(f"key {k!r} is given twice (give one comma list)")
         given.add(k)
