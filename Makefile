@@ -13,8 +13,9 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e ".[test]"
 	touch $@
 
+# Two workers: the suite is mostly single-threaded compiles and subprocesses (4.0 min against 5.1 on 2 cores).
 test: setup
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2
 
 # A short real training run (a few minutes on 2 CPU cores) that ends with the evaluation table.
 train: setup

@@ -5,8 +5,7 @@ Each member keeps the files of a single run in its own directory (config.json, v
 timing.jsonl, checkpoints/, episodes.json, eval.json, eval_random.json). The members of a group advance in
 lockstep, one compiled call of `updates_per_call` updates at a time; a member that has reached its
 total_episodes (or failed with a NaN) keeps its state while the others go on, so that it stops after the
-same number of updates as it would alone. Checkpoints of the members still training are taken at the same
-update counts, so a killed group resumes from the last update count that all of them saved.
+same number of updates as it would alone. Each member checkpoints and resumes on its own schedule.
 """
 
 from __future__ import annotations
@@ -269,27 +268,19 @@ def train(prog: Program, outs: list[Path], bar=None, label_of=None) -> dict:
 
 
 def _resume(members: list[Member], runner, vmapped: bool, ex: Experiment):
-    """Restore each member from its checkpoints; those still training from the last update count that all of
-    them saved (a kill between two members' saves leaves some a checkpoint ahead), or all from the start if one
-    of them has none yet. Metrics past the restored update are dropped."""
+    """Restore each member from its latest checkpoint (or start it afresh if it has none); drop its metrics
+    past the restored update. A vmapped member's numbers depend on its own state alone, so members may resume
+    from different update counts (a kill between two members' saves, or an extension of members that had
+    finished at different counts) and still continue exactly as they would have."""
     host0 = {k: 0 for k in HOST_KEYS}
-    templates = [_take(runner, i) if vmapped else runner for i in range(len(members))]
-    states, steps = list(templates), [None] * len(members)
+    states, steps = [], []
     for i, mb in enumerate(members):
+        template = _take(runner, i) if vmapped else runner
+        step, state = None, template
         if mb.cfg.resume and mb.ckpt.latest() is not None:
-            steps[i], states[i], mb.host = mb.ckpt.restore(templates[i], host0)
-    training = [i for i, mb in enumerate(members) if mb.active]
-    if any(steps[i] is None for i in training):
-        common = None
-    else:
-        common = min((steps[i] for i in training), default=None)
-    for i in training:
-        if steps[i] != common:
-            mb = members[i]
-            if common is None:
-                steps[i], states[i], mb.host = None, templates[i], dict(host0)
-            else:
-                steps[i], states[i], mb.host = members[i].ckpt.restore(templates[i], host0, common)
+            step, state, mb.host = mb.ckpt.restore(template, host0)
+        states.append(state)
+        steps.append(step)
     for i, mb in enumerate(members):
         if steps[i] is not None:
             mb.truncate_metrics()
