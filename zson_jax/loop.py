@@ -110,6 +110,8 @@ class Member:
         self.metrics_path = out / "metrics.jsonl"
         self.host = {k: 0 for k in HOST_KEYS}
         self.failed = None  # the error line of a NaN
+        self.next_eval = math.inf  # training episodes at which the next evaluation during training is due
+        self.last_ckpt = 0  # the update of the last checkpoint
 
     @property
     def active(self) -> bool:
@@ -144,9 +146,11 @@ def _keep(active, new, old):
     return jax.tree.map(lambda a, b: jnp.where(active.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
-def train(prog: Program, outs: list[Path], bar=None, label_of=None) -> dict:
+def train(prog: Program, outs: list[Path], bar=None) -> dict:
     """Train the program's members into `outs` (directories already prepared), evaluate them, write their files.
-    Returns {"interrupted": bool, "results": [eval dict per member], "failed": [error line or None]}."""
+    `bar`: a progress bar shared with other programs (a sweep), else one of its own. Returns {"interrupted",
+    "members" (their Member: counters, `failed`), and unless interrupted "results" (eval dict per member, None
+    for a failed one) and "random" (uniform actions on the same episodes)}."""
     ex, vmapped = prog.ex, prog.vmapped
     members = [Member(c, o) for c, o in zip(prog.cfgs, outs)]
     runner = prog.init(prog.keys, prog.hp, ex.env_params)
