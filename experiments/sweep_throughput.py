@@ -10,7 +10,7 @@ import sys
 import jax
 import numpy as np
 
-from zson_jax.bench import best_time
+from zson_jax.timing import best_time
 from zson_jax.config import TrainConfig
 from zson_jax.loop import compile_program
 

@@ -16,7 +16,6 @@ import dataclasses
 import json
 import resource
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -28,6 +27,7 @@ from zson_jax.actions import NUM_ACTIONS
 from zson_jax.config import TrainConfig, parse_overrides
 from zson_jax.errors import UserError, cli
 from zson_jax.run import Experiment
+from zson_jax.timing import matmul_gflops, timed
 
 
 @dataclasses.dataclass
@@ -42,31 +42,6 @@ class BenchConfig:
     matmul_size: int = 2048
     matmul_dtype: str = TrainConfig.matmul_dtype  # as training uses by default
     observe: str = TrainConfig.observe
-
-
-def best_time(compiled, *args, repeats=3) -> float:
-    """The fastest of `repeats` calls after a warm-up call, in seconds."""
-    jax.block_until_ready(compiled(*args))
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        best = min(best, time.perf_counter() - t)
-    return best
-
-
-def timed(fn, *args, repeats=3):
-    t = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t
-    return compiled, compile_s, best_time(compiled, *args, repeats=repeats)
-
-
-def matmul_gflops(n: int, repeats: int, dtype=jnp.float32) -> float:
-    """An n^3 matrix product; for bfloat16 with float32 accumulation and result, the form the model uses."""
-    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32).astype(dtype)
-    _, _, dt = timed(lambda x: jnp.dot(x, x, preferred_element_type=jnp.float32), a, repeats=repeats)
-    return 2 * n ** 3 / dt / 1e9
 
 
 def make_env_loop(ecfg: E.EnvConfig, num_envs: int, num_steps: int):

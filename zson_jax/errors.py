@@ -1,5 +1,7 @@
 """One exception type for user mistakes: the command lines print its message on one line and exit 2."""
 
+EARLY_INTERRUPT = "interrupted before the first update (nothing to checkpoint); rerun with resume=true"
+
 
 class UserError(Exception):
     """Bad input from the user (unknown class, malformed file, wrong config value, ...)."""

@@ -34,9 +34,10 @@ class EvalConfig:
     seed: int = -1  # fixes the episode list and the sampled actions; -1: the run's eval_seed (0 without a run)
 
 
-def suffix(settings: dict) -> str:
-    """'' for a run's own evaluation, else '_key=value,...' of the settings that differ from it."""
-    return "_" + ",".join(f"{k}={v}" for k, v in settings.items()) if settings else ""
+def suffix(settings: dict, own: dict) -> str:
+    """'' for a run's own evaluation (settings equal to `own`), else '_key=value,...' of those that differ."""
+    differ = [f"{k}={v}" for k, v in settings.items() if v != own[k]]
+    return "_" + ",".join(differ) if differ else ""
 
 
 def evaluate_untrained(ecfg: EvalConfig) -> int:
@@ -57,8 +58,8 @@ def evaluate_untrained(ecfg: EvalConfig) -> int:
     episodes = ex.episodes(per_room, seed)
     res = ex.evaluate({}, episodes, seed=seed)
     res.update(episodes_per_room=per_room, seed=seed)
-    tag = suffix({k: v for k, v in (("episodes_per_room", per_room), ("seed", seed))
-                  if v != {"episodes_per_room": TrainConfig.eval_episodes_per_room, "seed": 0}[k]})
+    tag = suffix({"episodes_per_room": per_room, "seed": seed},
+                 {"episodes_per_room": TrainConfig.eval_episodes_per_room, "seed": 0})
     EV.save_episodes(out / f"episodes{tag}.json", episodes)
     atomic_write(out / f"eval{tag}.json", json.dumps(res, indent=1))
     print(EV.table({f"{spec.label} ({per_room} episodes per room and group)": res}, ex.split.name,
@@ -95,10 +96,8 @@ def main(argv) -> int:
                                    ecfg.checkpoint if ecfg.checkpoint >= 0 else None)
     per_room = ecfg.episodes_per_room or cfg.eval_episodes_per_room
     seed = cfg.eval_seed if ecfg.seed < 0 else ecfg.seed
-    differs = {"checkpoint": step if step != max(steps) else None,
-               "episodes_per_room": per_room if per_room != cfg.eval_episodes_per_room else None,
-               "seed": seed if seed != cfg.eval_seed else None}
-    tag = suffix({k: v for k, v in differs.items() if v is not None})
+    tag = suffix({"checkpoint": step, "episodes_per_room": per_room, "seed": seed},
+                 {"checkpoint": max(steps), "episodes_per_room": cfg.eval_episodes_per_room, "seed": cfg.eval_seed})
     episodes = ex.episodes(per_room, seed)
     EV.save_episodes(run_dir / f"episodes{tag}.json", episodes)
     res = ex.evaluate(runner.params, episodes, seed=seed)

@@ -22,9 +22,8 @@ import os
 import sys
 from pathlib import Path
 
-from zson_jax.errors import UserError, cli, exit_on_sigint
+from zson_jax.errors import EARLY_INTERRUPT, UserError, cli, exit_on_sigint
 
-EARLY_INTERRUPT = "interrupted before the first update (nothing to checkpoint); rerun with resume=true"
 if __name__ == "__main__":
     exit_on_sigint(EARLY_INTERRUPT)
 
@@ -154,10 +153,10 @@ def check_resume(out: Path, members: list[Member], resume: bool):
 
 
 def run(argv: list[str]) -> int:
-    from zson_jax.bench import matmul_gflops
     from zson_jax.loop import check_memory, compile_program, train
     from zson_jax.run import Experiment, atomic_write, check_out_dir, check_writable, prepare_out_dir, writable
     from zson_jax.scenes import load_bank
+    from zson_jax.timing import matmul_gflops
 
     own, members = parse(argv)
     out = Path(own["out_dir"])

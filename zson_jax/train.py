@@ -12,9 +12,8 @@ import os
 import sys
 from pathlib import Path
 
-from zson_jax.errors import UserError, cli, exit_on_sigint
+from zson_jax.errors import EARLY_INTERRUPT, UserError, cli, exit_on_sigint
 
-EARLY_INTERRUPT = "interrupted before the first update (nothing to checkpoint); rerun with resume=true"
 if __name__ == "__main__":  # `python -m zson_jax.train`: a Ctrl-C during the imports below exits cleanly too
     exit_on_sigint(EARLY_INTERRUPT)
 

@@ -129,7 +129,8 @@ def load_grids(package: str | Path | None = None, verbose: bool = True):
     return tokens, depth
 
 
-def pose_order_check(tokens: np.ndarray, num_poses: np.ndarray) -> None:
+def check_pose_order(tokens: np.ndarray, num_poses: np.ndarray) -> None:
+    """The grids must cover the bank's poses one for one (a bank compiled from another scene set would not)."""
     if len(tokens) != int(np.sum(num_poses)):
         raise RuntimeError(f"view grids cover {len(tokens)} poses, the bank {int(np.sum(num_poses))}")
 

@@ -19,7 +19,7 @@ import numpy as np
 from zson_jax.embeddings import class_matrix
 from zson_jax.models.base import ModelOptions, Policy
 from zson_jax.models.layers import HIDDEN, LSTMCell, actor_critic, lstm_flops, matmul, xavier_uniform
-from zson_jax.viewgrid import NUM_TOKENS, load_grids
+from zson_jax.viewgrid import NUM_TOKENS, check_pose_order, load_grids
 from zson_jax.vocab import TARGETS
 
 CELLS = 49  # 7 x 7
@@ -33,8 +33,7 @@ DEPTH_SCALE = 5.0  # metres: depth enters as depth / 5, about 1 at the far wall 
 def tables(bank, split, glove_path=None) -> dict:
     """Per-pose view grids of the bank and the 22 targets' word vectors."""
     tokens, depth = load_grids()
-    if len(tokens) != int(np.sum(bank.num_poses)):
-        raise RuntimeError(f"view grids cover {len(tokens)} poses, the scene bank {int(np.sum(bank.num_poses))}")
+    check_pose_order(tokens, bank.num_poses)
     return {"grid_token": tokens, "grid_depth": depth, "target_glove": class_matrix(TARGETS, glove_path)
             .astype(np.float32)}
 

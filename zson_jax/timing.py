@@ -1,0 +1,34 @@
+"""Timing helpers shared by the commands and experiments: compile apart from running, best of a few calls,
+the machine's matrix-product rate."""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+
+
+def best_time(compiled, *args, repeats=3) -> float:
+    """The fastest of `repeats` calls after a warm-up call, in seconds."""
+    jax.block_until_ready(compiled(*args))
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def timed(fn, *args, repeats=3):
+    t = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t
+    return compiled, compile_s, best_time(compiled, *args, repeats=repeats)
+
+
+def matmul_gflops(n: int, repeats: int, dtype=jnp.float32) -> float:
+    """An n^3 matrix product; for bfloat16 with float32 accumulation and result, the form the model uses."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32).astype(dtype)
+    _, _, dt = timed(lambda x: jnp.dot(x, x, preferred_element_type=jnp.float32), a, repeats=repeats)
+    return 2 * n ** 3 / dt / 1e9
