@@ -31,7 +31,8 @@ class TrainConfig:
     max_grad_norm: float = 100.0
     updates_per_call: int = 20  # updates per compiled call (one progress-bar tick)
     checkpoint_every: int = 200  # updates between checkpoints
-    eval_every: int = 0  # training episodes between evaluations on the test scenes; 0: only at the end
+    eval_every: int = 0  # training episodes between evaluations; 0: only at the end
+    eval_scenes: str = "test"  # where a run evaluates: test (the 40 test scenes) or val (to choose hyperparameters)
     eval_episodes_per_room: int = 250
     eval_seed: int = 0  # fixes the evaluation episode list
     devices: int = 1  # data parallelism: shard the environments over this many devices (0: all)
@@ -49,7 +50,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 # Keys added after runs were recorded, with the value those runs used (their config.json lacks the key).
-LEGACY_DEFAULTS = {"matmul_dtype": "float32"}
+LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test"}
 
 
 def from_saved(saved: dict) -> dict:
@@ -60,7 +61,7 @@ def from_saved(saved: dict) -> dict:
 # Keys whose change does not alter what a run computes up to its end (resuming with them changed is allowed):
 # total_episodes only says where to stop, so a finished run can be extended with resume=true.
 # observe only picks how the same observations are computed.
-RUN_INDEPENDENT = {"out_dir", "resume", "eval_every", "checkpoint_every", "total_episodes", "observe"}
+RUN_INDEPENDENT = {"out_dir", "resume", "eval_every", "eval_scenes", "checkpoint_every", "total_episodes", "observe"}
 
 
 def key_values(cls, argv: list[str]) -> list[tuple[str, str]]:
@@ -130,6 +131,12 @@ def validate(cfg):
     for k in ("entropy_coef", "value_coef", "partial_reward_scale", "max_grad_norm", "eval_every"):
         if hasattr(cfg, k) and getattr(cfg, k) < 0:
             raise UserError(f"{k}={getattr(cfg, k)}: must not be negative")
+    for k in ("eval_scenes", "scenes"):
+        from zson_jax.vocab import SCENE_SETS
+
+        if hasattr(cfg, k) and getattr(cfg, k) not in SCENE_SETS:
+            raise UserError(f"{k}={getattr(cfg, k)!r}: must be one of {', '.join(SCENE_SETS)}"
+                            + closest(getattr(cfg, k), SCENE_SETS))
     if hasattr(cfg, "matmul_dtype"):
         from zson_jax.models.layers import MATMUL_DTYPES
 

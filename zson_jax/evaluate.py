@@ -1,10 +1,12 @@
-"""`python -m zson_jax.evaluate run_dir=DIR [checkpoint=STEP] [episodes_per_room=N] [seed=S]`: evaluate a
-trained run on the 40 test scenes; `python -m zson_jax.evaluate model=random split=SPLIT [out_dir=DIR]`: the
-same for a model without parameters, no run directory needed.
+"""`python -m zson_jax.evaluate run_dir=DIR [scenes=test|val] [checkpoint=STEP] [episodes_per_room=N] [seed=S]`:
+evaluate a trained run on the 40 test scenes (or the validation scenes, to choose hyperparameters);
+`python -m zson_jax.evaluate model=random split=SPLIT [out_dir=DIR]`: the same for a model without parameters,
+no run directory needed.
 
 A run's own evaluation (its latest checkpoint, its eval_episodes_per_room and eval_seed) writes eval.json and
-episodes.json, as training does; any other setting writes files of its own, named after what differs
-(eval_checkpoint=400,seed=3.json and episodes_seed=3.json), so that no evaluation overwrites another's result.
+episodes.json on the test scenes, eval_scenes=val.json and episodes_scenes=val.json on val, as training does;
+any other setting writes files of its own, named after what differs (eval_checkpoint=400,seed=3.json and
+episodes_checkpoint=400,seed=3.json), so that no evaluation overwrites another's result.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ class EvalConfig:
     checkpoint: int = -1  # a checkpoint step; -1: the latest
     episodes_per_room: int = 0  # 0: the run's eval_episodes_per_room (250 without a run)
     seed: int = -1  # fixes the episode list and the sampled actions; -1: the run's eval_seed (0 without a run)
+    scenes: str = "test"  # test: the 40 test scenes; val: the validation scenes (vocab.VAL_SCENES)
 
 
 def suffix(settings: dict, own: dict) -> str:
@@ -55,11 +58,11 @@ def evaluate_untrained(ecfg: EvalConfig) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"out_dir {out} is not writable: {e.strerror}")
-    episodes = ex.episodes(per_room, seed)
+    episodes = ex.episodes(per_room, seed, ecfg.scenes)
     res = ex.evaluate({}, episodes, seed=seed)
-    res.update(episodes_per_room=per_room, seed=seed)
-    tag = suffix({"episodes_per_room": per_room, "seed": seed},
-                 {"episodes_per_room": TrainConfig.eval_episodes_per_room, "seed": 0})
+    res.update(episodes_per_room=per_room, seed=seed, scenes=ecfg.scenes)
+    tag = suffix({"scenes": ecfg.scenes, "episodes_per_room": per_room, "seed": seed},
+                 {"scenes": "test", "episodes_per_room": TrainConfig.eval_episodes_per_room, "seed": 0})
     EV.save_episodes(out / f"episodes{tag}.json", episodes)
     atomic_write(out / f"eval{tag}.json", json.dumps(res, indent=1))
     print(EV.table({f"{spec.label} ({per_room} episodes per room and group)": res}, ex.split.name,
@@ -96,15 +99,17 @@ def main(argv) -> int:
                                    ecfg.checkpoint if ecfg.checkpoint >= 0 else None)
     per_room = ecfg.episodes_per_room or cfg.eval_episodes_per_room
     seed = cfg.eval_seed if ecfg.seed < 0 else ecfg.seed
-    tag = suffix({"checkpoint": step, "episodes_per_room": per_room, "seed": seed},
-                 {"checkpoint": max(steps), "episodes_per_room": cfg.eval_episodes_per_room, "seed": cfg.eval_seed})
-    episodes = ex.episodes(per_room, seed)
+    settings = {"checkpoint": step, "episodes_per_room": per_room, "seed": seed}
+    own_settings = {"checkpoint": max(steps), "episodes_per_room": cfg.eval_episodes_per_room, "seed": cfg.eval_seed}
+    own = settings == own_settings
+    tag = suffix({"scenes": ecfg.scenes, **settings}, {"scenes": "test", **own_settings})
+    episodes = ex.episodes(per_room, seed, ecfg.scenes)
     EV.save_episodes(run_dir / f"episodes{tag}.json", episodes)
     res = ex.evaluate(runner.params, episodes, seed=seed)
-    if tag:  # the run's own evaluation is written as training writes it, so it reproduces its bytes
+    if not own:  # the run's own evaluation is written as training writes it, so it reproduces its bytes
         res["checkpoint"] = int(step)
     atomic_write(run_dir / f"eval{tag}.json", json.dumps(res, indent=1))
-    print(EV.table({f"{ex.spec.label} (checkpoint {step})": res}, ex.split.name, paper=("Random", ex.spec.label)))
+    print(EV.table({f"{ex.spec.label} (checkpoint {step}, {ecfg.scenes} scenes)": res}, ex.split.name, paper=("Random", ex.spec.label)))
     print(f"wrote {run_dir / f'eval{tag}.json'}", file=sys.stderr)
     return 0
 

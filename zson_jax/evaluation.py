@@ -1,9 +1,9 @@
-"""Evaluation on the 40 test scenes (SPEC section 5): the episode list, the evaluator, the metrics and the
-Table-1 layout (the command is `python -m zson_jax.evaluate`).
+"""Evaluation on the 40 test scenes (SPEC section 5) or the validation scenes: the episode list, the evaluator,
+the metrics and the Table-1 layout (the command is `python -m zson_jax.evaluate`).
 
 The episode list is drawn from a fixed seed (default 0) with numpy, saved beside the results, and identical
-for every model: per class group (unseen, seen) and room type, `episodes_per_room` episodes, each a test
-scene drawn uniformly among those where some target of the group can be found, a target uniformly among
+for every model: per class group (unseen, seen) and room type, `episodes_per_room` episodes, each a scene of
+the set (test, or val: vocab.VAL_SCENES) drawn uniformly among those where some target of the group can be found, a target uniformly among
 those, a start position and rotation uniformly, horizon 0. At most 100 actions (200 in living rooms);
 actions are sampled from the policy, as in the paper.
 """
@@ -24,7 +24,7 @@ from zson_jax import models
 from zson_jax.actions import NUM_ACTIONS
 from zson_jax.learning import model_env
 from zson_jax.scenes import NUM_ROT, SceneBank, pose_index
-from zson_jax.vocab import ROOM_TYPES, TARGETS, Split
+from zson_jax.vocab import ROOM_TYPES, SCENE_SETS, TARGETS, Split
 
 GROUPS = ("unseen", "seen")
 MAX_STEPS = {"Kitchen": 100, "LivingRoom": 200, "Bedroom": 100, "Bathroom": 100}
@@ -44,8 +44,22 @@ PAPER = {
 }
 
 
-def make_episodes(bank: SceneBank, split: Split, episodes_per_room: int = 250, seed: int = 0) -> dict:
+def scene_pool(scene_names, scenes: str = "test") -> np.ndarray:
+    """(S,) bool: which of the bank's scenes (named in its info["scenes"]) belong to the set `scenes`."""
+    return np.array([n in SCENE_SETS[scenes] for n in scene_names])
+
+
+def scenes_tag(scenes: str) -> str:
+    """The file-name part of an evaluation on a scene set: '' for the test scenes, '_scenes=val' for val."""
+    return "" if scenes == "test" else f"_scenes={scenes}"
+
+
+def make_episodes(bank: SceneBank, split: Split, episodes_per_room: int = 250, seed: int = 0,
+                  pool: np.ndarray | None = None) -> dict:
+    """The episode list over the scenes `pool` ((S,) bool; default the test scenes). A room type without a scene
+    of the pool where the group's targets can be found has no episodes (its row is absent from by_room)."""
     rng = np.random.default_rng(seed)
+    pool = ~np.asarray(bank.is_train) if pool is None else np.asarray(pool)
     rows = []
     target_id, target_ok = np.asarray(bank.target_id), np.asarray(bank.target_ok)
     for g, group in enumerate(GROUPS):
@@ -54,7 +68,9 @@ def make_episodes(bank: SceneBank, split: Split, episodes_per_room: int = 250, s
             if not names:
                 continue
             ok = np.isin(target_id, [TARGETS.index(t) for t in names]) & target_ok
-            scenes = np.flatnonzero(ok.any(1) & ~np.asarray(bank.is_train) & (np.asarray(bank.room) == r))
+            scenes = np.flatnonzero(ok.any(1) & pool & (np.asarray(bank.room) == r))
+            if not len(scenes):
+                continue
             for _ in range(episodes_per_room):
                 s = rng.choice(scenes)
                 slot = rng.choice(np.flatnonzero(ok[s]))

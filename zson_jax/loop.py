@@ -158,8 +158,9 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
         runner = Lr.shard_runner(runner, Lr.data_mesh(ex.cfg.devices or None))
     runner = _resume(members, runner, vmapped, ex)
     episodes = ex.episodes()
+    tag = EV.scenes_tag(ex.cfg.eval_scenes)  # eval_scenes is shared by a program's members (not swept)
     for mb in members:
-        EV.save_episodes(mb.out / "episodes.json", episodes)
+        EV.save_episodes(mb.out / f"episodes{tag}.json", episodes)
 
     def progress():
         return sum(min(mb.host["episodes"], mb.cfg.total_episodes) for mb in members)
@@ -222,7 +223,8 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
                 state = _take(runner, i) if vmapped else runner
                 if mb.host["episodes"] >= mb.next_eval:
                     res = ex.evaluate(state.params, episodes, seed=mb.cfg.eval_seed)
-                    rec["eval"] = {g: res[g]["L>=1"] if res[g] else None for g in EV.GROUPS}
+                    rec["eval" + ("" if not tag else "_" + ex.cfg.eval_scenes)] = {
+                        g: res[g]["L>=1"] if res[g] else None for g in EV.GROUPS}
                     mb.next_eval += mb.cfg.eval_every
                 mf, tf = files[i]
                 mf.write(json.dumps(rec) + "\n")
@@ -257,7 +259,8 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
 
     exit_on_sigint("interrupted during the final evaluation: the checkpoints are saved; rerun with resume=true "
                    "to evaluate")
-    print(f"compile {prog.compile_s:.1f} s; evaluating on the 40 test scenes ...", file=sys.stderr)
+    where = "the 40 test scenes" if not tag else f"the {ex.cfg.eval_scenes} scenes"
+    print(f"compile {prog.compile_s:.1f} s; evaluating on {where} ...", file=sys.stderr)
     rnd = ex.evaluate({}, episodes, seed=ex.cfg.eval_seed, model="random")  # the same for every member
     results = []
     for i, mb in enumerate(members):
@@ -265,8 +268,8 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
             results.append(None)
             continue
         res = ex.evaluate((_take(runner, i) if vmapped else runner).params, episodes, seed=mb.cfg.eval_seed)
-        atomic_write(mb.out / "eval.json", json.dumps(res, indent=1))
-        atomic_write(mb.out / "eval_random.json", json.dumps(rnd, indent=1))
+        atomic_write(mb.out / f"eval{tag}.json", json.dumps(res, indent=1))
+        atomic_write(mb.out / f"eval_random{tag}.json", json.dumps(rnd, indent=1))
         results.append(res)
     return {"interrupted": False, "members": members, "results": results, "random": rnd}
 

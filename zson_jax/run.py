@@ -59,9 +59,11 @@ class Experiment:
         if self.spec.trainable:
             self.init, self.update, self.chunk, self.train, self.model = Lr.make_train(self.static)
 
-    def episodes(self, per_room=None, seed=None):
+    def episodes(self, per_room=None, seed=None, scenes=None):
+        """The evaluation episode list on the scene set `scenes` (test or val; default the config's eval_scenes)."""
+        pool = EV.scene_pool(self.info["scenes"], scenes or self.cfg.eval_scenes)
         return EV.make_episodes(self.bank, self.split, per_room or self.cfg.eval_episodes_per_room,
-                                self.cfg.eval_seed if seed is None else seed)
+                                self.cfg.eval_seed if seed is None else seed, pool)
 
     def evaluate(self, params, episodes, seed=0, model=None):
         """eval.json's dict for this config's model (or `model`, e.g. "random", whose params are {})."""

@@ -69,6 +69,10 @@ ROOM_OFFSET = {"Kitchen": 0, "LivingRoom": 200, "Bedroom": 300, "Bathroom": 400}
 ALL_SCENES: tuple[str, ...] = tuple(f"FloorPlan{ROOM_OFFSET[r] + i}" for r in ROOM_TYPES for i in range(1, 31))
 TRAIN_SCENES = tuple(s for s in ALL_SCENES if int(s[9:]) % 100 <= 20)
 TEST_SCENES = tuple(s for s in ALL_SCENES if int(s[9:]) % 100 > 20)
+# Validation (for choosing hyperparameters, never the test scenes): the last five training floorplans of each room
+# type, with the split's classes as targets; they stay in training (see docs/training.md, "Validation").
+VAL_SCENES = tuple(s for s in TRAIN_SCENES if int(s[9:]) % 100 > 15)
+SCENE_SETS = {"test": TEST_SCENES, "val": VAL_SCENES}
 
 
 def room_of_scene(scene: str) -> str:
