@@ -2,12 +2,15 @@
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import jax
+import numpy as np
 import pytest
 
 TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=10",
@@ -220,7 +223,21 @@ def test_nan_in_training_stops_with_last_good_checkpoint(tmp_path):
     d = tmp_path / "nan"
     r = call("zson_jax.train", *TINY, "total_episodes=400", "lr=1e30", f"out_dir={d}")
     assert_user_error(r, "NaN or inf in training at update")
-    assert (d / "checkpoints").exists() and not (d / "eval.json").exists()
+    assert not (d / "eval.json").exists()
+    first, kept = re.search(r"at update (\d+)\.\.\d+; stopped, the last good checkpoint \((\d+)\)", r.stderr).groups()
+    # The checkpoint the message names was saved, it is the update before the failure, and it is finite.
+    from zson_jax.config import parse_overrides, TrainConfig
+    from zson_jax.run import Checkpoints, Experiment
+
+    ck = Checkpoints(d / "checkpoints")
+    assert ck.mngr.all_steps() == [int(kept)] and int(kept) == int(first) - 1
+    ex = Experiment(parse_overrides(TrainConfig, [*TINY, "lr=1e30"]))
+    template = jax.jit(ex.init)(jax.random.PRNGKey(0), ex.hp, ex.env_params)
+    step, state, host = ck.restore(template, {"updates": 0, "episodes": 0, "env_steps": 0})
+    assert step == int(kept) and host["updates"] == int(kept)
+    assert all(np.isfinite(x).all() for x in jax.tree.leaves(jax.device_get(state.params)))
+    metrics = (d / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(m)["update"] for m in metrics][-1:] == ([int(kept)] if int(kept) else [])
 
 
 def test_bench_prints_one_json_line():

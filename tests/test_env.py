@@ -10,7 +10,7 @@ from conftest import make_scene, obj
 from zson_jax import env as E
 from zson_jax import geometry as geo
 from zson_jax.embeddings import cosine_matrix
-from zson_jax.scenes import NUM_HOR, NUM_ROT, build_bank, pose_index
+from zson_jax.scenes import NUM_HOR, NUM_ROT, UNREACHABLE, build_bank, pose_index
 from zson_jax.vocab import TARGET_INDEX, VOCAB_INDEX, parse_split
 
 EYE = geo.EYE_HEIGHT
@@ -135,25 +135,35 @@ def test_reward_algorithm_1(tiny, partial, scale):
 
 
 def test_auto_reset_resets_cs_max_and_reports_spl(tiny):
-    cfg = E.EnvConfig(num_rows=101, max_steps=3)
+    cfg = E.EnvConfig(num_rows=101, max_steps=8)
     p = params_for(tiny, "normal")
-    s = state_at(p, 0, 2, target="Toaster", max_steps=3)
+    s = state_at(p, 0, 6, target="Toaster", max_steps=8)  # x = 0 facing -x: the Toaster is behind
     s = s.replace(cs_max=jnp.float32(0.9))
-    key = jax.random.PRNGKey(0)
-    s1, obs, r, done, info = E.step(cfg, p, s, MOVE, key)
-    assert not bool(done) and int(s1.t) == 1
-    s2, obs, r, done, info = E.step(cfg, p, s1, MOVE, key)  # now at x = 0.5 facing the Toaster
-    s3, obs, r, done, info = E.step(cfg, p, s2, DONE, key)
-    assert bool(done) and bool(info["success"]) and int(info["length"]) == 3
     L = int(s.L)
-    assert float(info["spl"]) == pytest.approx(L / max(L, 3))
-    assert int(s3.t) == 0 and float(s3.cs_max) == 0.0  # the fresh episode starts with CS_max = 0
+    assert 2 <= L <= 5  # it must turn (at most four times) before Done
+    words = E.random_words(jax.random.PRNGKey(0), (E.RESET_WORDS,))
+    for a in (LEFT, RIGHT, RIGHT, RIGHT, RIGHT, RIGHT):  # a detour of two turns, then round to +x
+        s, obs, r, done, info = E.step(cfg, p, s, a, words)
+        assert not bool(done)
+    assert int(s.pose) == pose_index(0, 2, 0) and int(s.t) == 6
+    old = s
+    s, obs, r, done, info = E.step(cfg, p, s, DONE, words, terminal_obs=True)
+    assert bool(done) and bool(info["success"]) and int(info["length"]) == 7 and int(info["L"]) == L
+    assert float(info["spl"]) == pytest.approx(L / 7)
+    assert int(s.t) == 0 and float(s.cs_max) == 0.0  # the fresh episode starts with CS_max = 0
+    # The state and observation after the auto-reset are the fresh episode's; terminal_obs is the old one's view.
+    fresh, fresh_obs = E.reset_from_words(cfg, p, words)
+    chex.assert_trees_all_equal(s, fresh)
+    chex.assert_trees_all_equal(obs, fresh_obs, E.observe(p, fresh.pose, fresh.target))
+    chex.assert_trees_all_equal(info["terminal_obs"], E.observe(p, old.pose, old.target))
     chex.assert_shape(obs, (101, 5))
     # truncation at max_steps
+    cfg3 = E.EnvConfig(num_rows=101, max_steps=3)
     s = state_at(p, 0, 6, target="Toaster", max_steps=3)
     for i in range(3):
-        s, obs, r, done, info = E.step(cfg, p, s, LEFT if i % 2 else RIGHT, key)
-    assert bool(done) and bool(info["truncated"]) and not bool(info["terminated"])
+        s, obs, r, done, info = E.step(cfg3, p, s, LEFT if i % 2 else RIGHT, words)
+        assert bool(done) == (i == 2)
+    assert bool(info["truncated"]) and not bool(info["terminated"]) and float(info["spl"]) == 0.0
 
 
 def test_L_on_hand_made_scene(tiny):
@@ -177,13 +187,22 @@ def test_sr_and_spl_metrics_against_hand_computation():
     from zson_jax.evaluation import metrics
 
     split = parse_split("18_4")
-    # four seen episodes in two rooms: L = 3, 6, 1, 8; lengths 3, 12, 5, 8; successes 1, 1, 0, 1
-    ep = {"group": np.array([1, 1, 1, 1]), "room": np.array([0, 0, 1, 1]), "L": np.array([3, 6, 1, 8])}
-    res = metrics(ep, np.array([True, True, False, True]), np.array([3, 12, 5, 8]), split)
-    assert res["unseen"] is None
-    assert res["seen"]["L>=1"] == {"SR": 75.0, "SPL": round(100 * (1 + 0.5 + 0 + 1) / 4, 2), "episodes": 4}
-    assert res["seen"]["L>=5"] == {"SR": 100.0, "SPL": 75.0, "episodes": 2}
-    assert res["seen"]["by_room"]["Kitchen"] == {"SR": 100.0, "SPL": 75.0}
+    # Seen: L = 4, 5, 1, 8, 5 in Kitchen, Kitchen, LivingRoom, LivingRoom, Bathroom; lengths 4, 10, 5, 8, 7;
+    # successes 1, 1, 0, 1, 0 -> SPL 1, 0.5, 0, 1, 0. L>=5 holds episodes 2, 4 and 5 (L = 4 is out, L = 5 in).
+    # Unseen: two Bedroom episodes, L = 2, 3: none has L >= 5.
+    ep = {"group": np.array([1, 1, 1, 1, 1, 0, 0]), "room": np.array([0, 0, 1, 1, 3, 2, 2]),
+          "L": np.array([4, 5, 1, 8, 5, 2, 3])}
+    res = metrics(ep, np.array([1, 1, 0, 1, 0, 1, 0], bool), np.array([4, 10, 5, 8, 7, 3, 3]), split)
+    assert res["seen"]["L>=1"] == {"SR": 60.0, "SPL": 50.0, "episodes": 5}
+    assert res["seen"]["L>=5"] == {"SR": 66.67, "SPL": 50.0, "episodes": 3}
+    assert res["seen"]["by_room"] == {"Kitchen": {"SR": 100.0, "SPL": 75.0}, "LivingRoom": {"SR": 50.0, "SPL": 50.0},
+                                      "Bathroom": {"SR": 0.0, "SPL": 0.0}}
+    assert res["unseen"]["L>=1"] == {"SR": 50.0, "SPL": 33.33, "episodes": 2}
+    assert res["unseen"]["L>=5"] == {"SR": None, "SPL": None, "episodes": 0}
+    assert res["unseen"]["by_room"] == {"Bedroom": {"SR": 50.0, "SPL": 33.33}}
+    # a group without episodes is None
+    only_seen = {k: v[:5] for k, v in ep.items()}
+    assert metrics(only_seen, np.ones(5, bool), np.full(5, 8), split)["unseen"] is None
 
 
 def test_uniform_index_is_the_exact_multiply_high():
@@ -217,22 +236,59 @@ def test_random_words_deterministic_and_uniform():
 
 
 def test_reset_draws_only_usable_episodes_uniformly(bank):
-    """Training resets on the real bank: a training scene of the room, a usable seen target, a valid start."""
-    b, _ = bank
-    split = parse_split("14_8")
-    p = E.make_params(b, split)
-    cfg = E.EnvConfig(num_rows=len(split.rows))
-    n = 20000
-    draw = jax.jit(jax.vmap(lambda p, w: E.reset_from_words(cfg, p, w), in_axes=(None, 0)))  # tables as an argument
-    states, _ = draw(p, E.reset_words(jax.random.PRNGKey(3), n))
-    scene, slot = np.asarray(states.scene), np.asarray(states.slot)
-    assert np.asarray(p.slot_ok)[scene, slot].all()
-    assert np.asarray(b.is_train)[scene].all()
-    rooms = np.asarray(b.room)[scene]
-    assert np.abs(np.bincount(rooms, minlength=4) / n - 0.25).max() < 0.015
-    pos = (np.asarray(states.pose) - np.asarray(b.pose_offset)[scene]) // (NUM_ROT * NUM_HOR)
-    assert (pos >= 0).all() and (pos < np.asarray(b.num_positions)[scene]).all()
-    # Within one scene, the usable target slots are drawn equally often.
-    s0 = np.bincount(scene).argmax()
-    counts = np.bincount(slot[scene == s0], minlength=6)[np.asarray(p.slot_ok)[s0]]
-    assert counts.min() > 0.8 * counts.mean()
+    """Training resets on the real bank, against the split and the scene lists (not the code's own tables): a
+    training scene of the room, a seen target of the room that can be found there, a valid start at horizon 0;
+    room, scene, target, position and rotation each uniform."""
+    from zson_jax.vocab import ROOM_TYPES, TARGETS, TARGETS_BY_ROOM, TRAIN_SCENES
+
+    b, info = bank
+    for name in ("14_8", "18_4"):
+        split = parse_split(name)
+        p = E.make_params(b, split)
+        cfg = E.EnvConfig(num_rows=len(split.rows))
+        n = 40000
+        draw = jax.jit(jax.vmap(lambda p, w: E.reset_from_words(cfg, p, w), in_axes=(None, 0)))  # tables as an argument
+        states, _ = draw(p, E.reset_words(jax.random.PRNGKey(3), n))
+        scene, target = np.asarray(states.scene), np.asarray(states.target)
+        names = np.array(info["scenes"])[scene]
+        assert np.isin(names, TRAIN_SCENES).all()
+        assert all(TARGETS[t] in split.seen for t in np.unique(target))
+        rooms = np.asarray(b.room)[scene]
+        for r, room in enumerate(ROOM_TYPES):
+            assert set(TARGETS[t] for t in np.unique(target[rooms == r])) <= set(TARGETS_BY_ROOM[room])
+        pose = np.asarray(states.pose)
+        assert (pose % NUM_HOR == 0).all()  # horizon 0
+        L = np.asarray(states.L)  # the target can be found from the start: a finite shortest path
+        assert (L >= 1).all() and (L < UNREACHABLE).all()
+        assert np.abs(np.bincount(rooms, minlength=4) / n - 0.25).max() < 0.015
+        rot = (pose // NUM_HOR) % NUM_ROT
+        assert np.abs(np.bincount(rot, minlength=NUM_ROT) / n - 1 / NUM_ROT).max() < 0.01
+        # Within a room, every usable training scene (one with a seen target of the room) equally often.
+        for r, room in enumerate(ROOM_TYPES):
+            usable = [i for i, s in enumerate(info["scenes"]) if s in TRAIN_SCENES and np.asarray(b.room)[i] == r
+                      and any(t >= 0 and TARGETS[t] in split.seen and ok
+                              for t, ok in zip(np.asarray(b.target_id)[i], np.asarray(b.target_ok)[i]))]
+            counts = np.bincount(scene[rooms == r], minlength=len(info["scenes"]))
+            assert set(np.flatnonzero(counts)) == set(usable)
+            assert counts[usable].min() > 0.8 * counts[usable].mean()
+        # Within one scene, the usable target slots and the start positions are drawn equally often.
+        s0 = np.bincount(scene).argmax()
+        in_s0 = scene == s0
+        slot_counts = np.bincount(np.asarray(states.slot)[in_s0], minlength=6)
+        found = [k for k, t in enumerate(np.asarray(b.target_id)[s0])
+                 if t >= 0 and TARGETS[t] in split.seen and np.asarray(b.target_ok)[s0, k]]
+        assert set(np.flatnonzero(slot_counts)) == set(found)
+        assert slot_counts[found].min() > 0.8 * slot_counts[found].mean()
+        pos = (pose[in_s0] - np.asarray(b.pose_offset)[s0]) // (NUM_ROT * NUM_HOR)
+        npos = int(np.asarray(b.num_positions)[s0])
+        assert pos.min() >= 0 and pos.max() < npos
+        # chi-square of the positions against uniform, below its 0.1% point (about dof + 4.5 sqrt(dof))
+        c = np.bincount(pos, minlength=npos)
+        chi2 = ((c - in_s0.sum() / npos) ** 2 / (in_s0.sum() / npos)).sum()
+        assert chi2 < (npos - 1) + 4.5 * np.sqrt(2 * (npos - 1))
+        # The choices are independent: the start position does not depend on the target slot, nor the rotation
+        # on the room (draws that shared a random word would tie them).
+        for k in found:
+            assert abs(pos[np.asarray(states.slot)[in_s0] == k].mean() / (npos - 1) - 0.5) < 0.08
+        for r in range(len(ROOM_TYPES)):
+            assert np.abs(np.bincount(rot[rooms == r], minlength=NUM_ROT) / (rooms == r).sum() - 1 / NUM_ROT).max() < 0.02

@@ -133,13 +133,25 @@ def test_without_a_compiler_auto_falls_back_and_kernel_is_an_error(tmp_path):
 
 
 def test_build_is_cached_by_source(tmp_path, monkeypatch):
-    monkeypatch.setenv("ZSON_CACHE", str(tmp_path))
+    import ctypes
+    import shutil
+
+    # A compiler wrapper that logs each call: the test counts real builds, not the names they would have.
+    log = tmp_path / "calls"
+    cxx = tmp_path / "cxx"
+    cxx.write_text(f'#!/bin/sh\necho x >> {log}\nexec {shutil.which("c++")} "$@"\n')
+    cxx.chmod(0o755)
+    monkeypatch.setenv("CXX", str(cxx))
+    monkeypatch.setenv("ZSON_CACHE", str(tmp_path / "cache"))
+    builds = lambda: len(log.read_text().splitlines()) if log.exists() else 0  # noqa: E731
     src = tmp_path / "k.cc"
     src.write_text('extern "C" int zson_probe() { return 1; }\n')
     lib = kernels._build(src)
-    assert lib.exists() and kernels._build(src) == lib  # the second call finds it
+    assert builds() == 1 and ctypes.CDLL(str(lib)).zson_probe() == 1
+    assert kernels._build(src) == lib and builds() == 1  # the second call finds it and compiles nothing
     src.write_text('extern "C" int zson_probe() { return 2; }\n')
-    assert kernels._build(src) != lib  # an edit rebuilds under a new name
+    lib2 = kernels._build(src)
+    assert builds() == 2 and lib2 != lib and ctypes.CDLL(str(lib2)).zson_probe() == 2  # an edit rebuilds
 
 
 def test_kernel_with_one_side_unbatched_and_refusing_batched_tables(params):

@@ -8,9 +8,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from zson_jax import env as E
+from zson_jax.embeddings import cosine_matrix
 from zson_jax.vocab import parse_split
 
 MAX_STEPS = 30
+SCALE = 0.5  # not 1.0, so that the reward's scale is checked
 
 
 @pytest.fixture(scope="module")
@@ -18,38 +20,65 @@ def world(bank):
     b, _ = bank
     split = parse_split("14_8")
     cfg = E.EnvConfig(num_rows=len(split.rows), max_steps=MAX_STEPS)
-    p = E.make_params(b, split, partial_reward_scale=1.0)
-    reset = jax.jit(lambda k: E.reset(cfg, p, k))
-    step = jax.jit(lambda s, a, k: E.step(cfg, p, s, a, k))
-    return b, p, reset, step
+    p = E.make_params(b, split, partial_reward_scale=SCALE)
+    reset = jax.jit(lambda p, k: E.reset(cfg, p, k))  # tables as an argument, as the project's code passes them
+    step = jax.jit(lambda p, s, a, w: E.step(cfg, p, s, a, w))
+    observe = jax.jit(lambda p, pose, target: E.observe(p, pose, target, kernel=False))
+    # A numpy reference of the view's CS_max (Algorithm 1): each detection slot's row CS, 0 for a padded or removed slot.
+    cos = cosine_matrix()[list(split.rows)]
+    row_of_vocab = -np.ones(102, np.int64)
+    row_of_vocab[list(split.rows)] = np.arange(len(split.rows))
+    rows = row_of_vocab[np.asarray(b.det_class)]  # det_class -1 pads index entry 101: -1
+    return b, p, reset, step, observe, (rows, cos)
+
+
+def view_cs(ref, pose, target):
+    rows, cos = ref
+    r = rows[pose]
+    return max(float(cos[k, target]) if k >= 0 else 0.0 for k in r)
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 2 ** 31 - 1), actions=st.lists(st.integers(0, 5), min_size=1, max_size=70))
 def test_any_action_sequence_keeps_invariants(world, seed, actions):
-    b, p, reset, step = world
+    b, p, reset, step, observe, ref = world
     key = jax.random.PRNGKey(seed)
-    state, obs = reset(key)
+    state, obs = reset(p, key)
     offset, num_poses = np.asarray(b.pose_offset), np.asarray(b.num_poses)
-    success_bits = np.asarray(b.success)
+    success_bits, next_pose = np.asarray(b.success), np.asarray(b.next_pose)
     for i, a in enumerate(actions):
         prev = jax.device_get(state)
-        state, obs, reward, done, info = step(state, jnp.int32(a), jax.random.fold_in(key, i))
+        words = E.random_words(jax.random.fold_in(key, i), (E.RESET_WORDS,))
+        state, obs, reward, done, info = step(p, state, jnp.int32(a), words)
         s, o, r = jax.device_get(state), np.asarray(obs), float(reward)
         sc = int(s.scene)
         assert offset[sc] <= int(s.pose) < offset[sc] + num_poses[sc]  # the pose stays in its scene's graph
         assert int(s.pose) % 2 == 0 or int(s.t) > 0  # episodes start at horizon 0
         assert np.isfinite(o).all() and o.shape == (93, 5)
-        assert set(np.unique(o[:, 0])) <= {0.0, 1.0}
-        assert (o[:, 1:4] >= 0).all() and (o[:, 1:4] <= 1).all() and (np.abs(o[:, 4]) <= 1 + 1e-6).all()
-        assert -0.01 - 1e-6 <= r <= 5.0
+        np.testing.assert_array_equal(o, np.asarray(observe(p, state.pose, state.target)))  # obs == observe(state)
         assert 1 <= int(info["length"]) <= MAX_STEPS and int(s.t) <= MAX_STEPS
-        if bool(info["success"]):
-            assert a == 5 and (success_bits[int(prev.pose)] >> int(prev.target)) & 1
-            assert r == 5.0
+        visible = bool((success_bits[int(prev.pose)] >> int(prev.target)) & 1)
+        assert bool(info["success"]) == (a == 5 and visible)
+        moved = int(next_pose[int(prev.pose), a])
+        cs = view_cs(ref, moved, int(prev.target))
         if a == 5:
-            assert bool(done) and bool(info["terminated"])
+            assert bool(done) and bool(info["terminated"]) and r == (5.0 if visible else 0.0)
+        elif cs > float(prev.cs_max):
+            assert r == pytest.approx(SCALE * cs, abs=1e-6)
+        else:
+            assert r == pytest.approx(-0.01)
         if bool(done):
             assert int(s.t) == 0 and float(s.cs_max) == 0.0  # auto-reset
         else:
-            assert int(s.t) == int(prev.t) + 1 and float(s.cs_max) >= float(prev.cs_max)
+            assert int(s.pose) == moved and int(s.scene) == int(prev.scene) and int(s.target) == int(prev.target)
+            assert int(s.t) == int(prev.t) + 1
+            assert float(s.cs_max) == pytest.approx(max(float(prev.cs_max), cs), abs=1e-6)
+
+
+def test_step_refuses_a_prng_key_for_its_reset_words(world):
+    b, p, reset, step, *_ = world
+    state, _ = reset(p, jax.random.PRNGKey(0))
+    with pytest.raises(TypeError, match="reset words"):
+        step(p, state, jnp.int32(0), jax.random.PRNGKey(1))
+    with pytest.raises(TypeError, match="reset words"):
+        step(p, state, jnp.int32(0), jnp.zeros(E.RESET_WORDS, jnp.int32))

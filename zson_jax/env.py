@@ -277,6 +277,10 @@ def step(cfg: EnvConfig, params: EnvParams, state: EnvState, action, words, term
     this step ends one (`reset_words` makes them for a batch). Returns (state, obs, reward, done, info); info
     holds the finished episode's statistics (valid where done) and, with terminal_obs, the pre-reset
     observation."""
+    # A PRNG key passed here would be clamped into 4 words without an error (jnp indexing): refuse it.
+    if jnp.shape(words) != (RESET_WORDS,) or jnp.result_type(words) != jnp.uint32:
+        raise TypeError(f"env.step takes ({RESET_WORDS},) uint32 reset words (env.reset_words / random_words), "
+                        f"not an array of shape {jnp.shape(words)} and type {jnp.result_type(words)}")
     new, reward, terminated, truncated, success = transition(cfg, params, state, action)
     done = terminated | truncated
     fresh, _ = reset_from_words(cfg, params, words)
