@@ -219,6 +219,31 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     assert read_run(killed) == read_run(ref)
 
 
+def test_resume_on_a_new_directory_with_evaluations_and_changed_run_independent_keys(tmp_path):
+    """resume=true on a directory that holds nothing starts a run (`make train` passes it); a run stopped at
+    200 episodes and resumed to 400 with another checkpoint_every gives the uninterrupted run, its evaluations
+    during training (eval_every) included; a finished run resumed again only re-evaluates."""
+    base = [*TINY, "eval_every=150"]
+    ref, d = tmp_path / "ref", tmp_path / "d"
+    assert call("zson_jax.train", *base, "total_episodes=400", f"out_dir={ref}").returncode == 0
+    r = call("zson_jax.train", *base, "total_episodes=200", f"out_dir={d}", "resume=true")
+    assert r.returncode == 0 and "resumed" not in r.stderr, r.stderr[-2000:]
+    r = call("zson_jax.train", *base, "total_episodes=400", "checkpoint_every=7", f"out_dir={d}", "resume=true")
+    assert r.returncode == 0 and "resumed from checkpoint" in r.stderr, r.stderr[-2000:]
+    metrics, ev = read_run(d)
+    assert (metrics, ev) == read_run(ref)
+    evals = [json.loads(m) for m in metrics.splitlines() if "eval" in json.loads(m)]
+    assert len(evals) == 2 and evals[0]["episodes"] >= 150 and evals[1]["episodes"] >= 300
+    updates = [json.loads(m)["update"] for m in metrics.splitlines()]
+    assert updates == sorted(set(updates))  # no chunk written twice across the resume
+    # the finished run, its evaluation lost (a kill during it): resume=true evaluates again, same bytes
+    own = (d / "eval.json").read_bytes()
+    (d / "eval.json").unlink()
+    r = call("zson_jax.train", *base, "total_episodes=400", f"out_dir={d}", "resume=true")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (d / "eval.json").read_bytes() == own and (d / "metrics.jsonl").read_text() == metrics
+
+
 def test_nan_in_training_stops_with_last_good_checkpoint(tmp_path):
     d = tmp_path / "nan"
     r = call("zson_jax.train", *TINY, "total_episodes=400", "lr=1e30", f"out_dir={d}")

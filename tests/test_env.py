@@ -242,7 +242,7 @@ def test_reset_draws_only_usable_episodes_uniformly(bank):
     from zson_jax.vocab import ROOM_TYPES, TARGETS, TARGETS_BY_ROOM, TRAIN_SCENES
 
     b, info = bank
-    for name in ("14_8", "18_4"):
+    for name in ("14_8", "18_4", "normal", "Toaster,Pillow,Mirror"):  # every split, and a custom one
         split = parse_split(name)
         p = E.make_params(b, split)
         cfg = E.EnvConfig(num_rows=len(split.rows))

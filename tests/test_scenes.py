@@ -132,3 +132,36 @@ def test_malformed_inputs():
     with pytest.raises(UserError, match="off-grid points"):
         check_grid([[0.0, 0.25], [0.1, 0.5]], "r.npy")
     np.testing.assert_allclose(check_grid([[0.5, 0.25], [0.5, 0.25]], "r.npy"), [[0.5, 0.25]])
+
+
+def test_bank_cache_reused_rebuilt_when_damaged_and_invalidated_by_its_inputs(tmp_path, monkeypatch):
+    """load_bank's cache, with the compile itself replaced by a counter around a one-scene bank."""
+    import zson_jax.scenes as SC
+    from conftest import make_scene, obj
+
+    tiny = SC.build_bank({"FloorPlan1": make_scene([obj("T", "Toaster", [1.2, 1.3, -0.1], [1.3, 1.5, 0.1])],
+                                                   [[0, 0], [0.25, 0]])}, scenes=("FloorPlan1",))
+    builds = []
+    monkeypatch.setenv("ZSON_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(SC, "read_package", lambda package: {"read": package.read_bytes()})
+    monkeypatch.setattr(SC, "build_bank", lambda raw: builds.append(raw["read"]) or tiny)
+    package = tmp_path / "objects.json.gz"
+    package.write_bytes(b"first")
+    bank, info = SC.load_bank(package)
+    assert len(builds) == 1 and info == tiny[1]
+    [cached] = (tmp_path / "cache").glob("bank-*.npz")
+    again, info2 = SC.load_bank(package)  # from the cache: no compile, the same arrays
+    assert len(builds) == 1 and info2 == info
+    for f in SC._FIELDS:
+        np.testing.assert_array_equal(getattr(again, f), getattr(bank, f))
+    cached.write_bytes(cached.read_bytes()[:100])  # a damaged (truncated) cache is rebuilt and rewritten
+    SC.load_bank(package)
+    assert len(builds) == 2 and np.load(cached)["next_pose"].shape == tiny[0].next_pose.shape
+    SC.load_bank(package)
+    assert len(builds) == 2
+    package.write_bytes(b"second")  # another scene file: another key, compiled again
+    SC.load_bank(package)
+    assert builds[-1] == b"second" and len(builds) == 3
+    monkeypatch.setattr(SC, "_source_hash", lambda: "edited compiler")  # an edit of the compiler's sources
+    SC.load_bank(package)
+    assert len(builds) == 4 and len(list((tmp_path / "cache").glob("bank-*.npz"))) == 3

@@ -18,6 +18,7 @@ import json
 import os
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -365,8 +366,8 @@ def load_bank(package: str | Path | None = None, use_cache: bool = True, verbose
                 bank = SceneBank(**{f: z[f] for f in _FIELDS})
                 info = json.loads(str(z["info"]))
             return bank, info
-        except (OSError, KeyError, ValueError):
-            pass  # a damaged cache is rebuilt below
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+            pass  # a damaged cache (a truncated file is no zip) is rebuilt below
     raw = read_package(package)
     if verbose:
         print(f"compiling {len(ALL_SCENES)} scenes (cache key {key}) ...", file=sys.stderr)

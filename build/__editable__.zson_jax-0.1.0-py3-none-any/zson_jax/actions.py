@@ -1,0 +1,1 @@
+/work/main/zson_jax/actions.py

@@ -1,0 +1,1 @@
+/work/main/zson_jax/models/__init__.py

@@ -1,0 +1,1 @@
+/work/main/zson_jax/models/ssnet.py

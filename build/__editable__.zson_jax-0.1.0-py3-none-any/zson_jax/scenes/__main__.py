@@ -1,0 +1,1 @@
+/work/main/zson_jax/scenes/__main__.py
