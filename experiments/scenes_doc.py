@@ -8,7 +8,7 @@ import numpy as np
 
 from zson_jax import geometry as geo
 from zson_jax.ithor import read_package
-from zson_jax.plots import show_pose
+from zson_jax.scene_pictures import show_pose
 from zson_jax.scenes import NUM_HOR, SceneGeometry, clean_positions, load_bank, summary, usable_objects
 from zson_jax.vocab import ALL_SCENES, ROOM_TYPES, TARGETS_BY_ROOM
 

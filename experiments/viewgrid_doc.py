@@ -4,7 +4,7 @@ of docs/scenes.md's pictures: `python experiments/viewgrid_doc.py`."""
 from pathlib import Path
 
 from zson_jax.ithor import read_package
-from zson_jax.plots import show_pose
+from zson_jax.scene_pictures import show_pose
 
 ROOT = Path(__file__).resolve().parent.parent
 POSES = [("FloorPlan1", (-1.0, 0.5, 270.0, 30.0)), ("FloorPlan201", None), ("FloorPlan301", None),

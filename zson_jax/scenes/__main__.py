@@ -8,7 +8,7 @@ import sys
 
 from zson_jax.errors import UserError, cli
 from zson_jax.ithor import read_package
-from zson_jax.plots import show_pose
+from zson_jax.scene_pictures import show_pose
 from zson_jax.scenes import load_bank, scene_index, summary, visible_objects
 
 
