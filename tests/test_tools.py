@@ -68,3 +68,45 @@ def test_trailing_mean():
     np.testing.assert_allclose(trailing_mean([1, 2, 3], 1), [1, 2, 3])
     np.testing.assert_allclose(trailing_mean([2, 4, 6, 8], 3), [2, 3, 4, 6])
     assert json.dumps(list(trailing_mean([1.0], 5))) == "[1.0]"
+
+
+def test_visualize_writes_one_frame_per_step(tiny_run, tmp_path):
+    run, _ = tiny_run
+    from zson_jax import evaluation as EV
+    from zson_jax.run import load_run
+
+    cfg, ex, _, _, runner = load_run(run)
+    episodes = ex.episodes()
+    s1, n1 = EV.evaluate(runner.params, cfg.model, ex.static.model_options, ex.env_cfg, ex.env_params, episodes,
+                         seed=cfg.eval_seed)
+    s2, n2, tr = EV.evaluate(runner.params, cfg.model, ex.static.model_options, ex.env_cfg, ex.env_params,
+                             episodes, seed=cfg.eval_seed, trace=True)
+    # the traced evaluator runs the same episodes with the same actions as the one eval.json counts
+    np.testing.assert_array_equal(s1, s2)
+    np.testing.assert_array_equal(n1, n2)
+    seen = np.flatnonzero(episodes["group"] == 1)
+    k = 3
+    i = seen[k]
+    nxt = np.asarray(ex.bank.next_pose)
+    for t in range(n2[i] - 1):  # the trace is a walk of the pose graph
+        assert tr["pose"][t + 1, i] == nxt[tr["pose"][t, i], tr["action"][t, i]]
+    r = call("zson_jax.visualize", f"run_dir={run}", f"episode={k}", "group=seen")
+    assert r.returncode == 0, r.stderr
+    gif, png = run / f"episode_seen_{k}.gif", run / f"episode_seen_{k}.png"
+    with Image.open(gif) as im:
+        assert im.format == "GIF" and im.n_frames == n2[i]
+    png_size(png)
+    assert f"seen episode {k} of {len(seen)}" in r.stdout
+    for choice in ("worst", "random"):
+        r = call("zson_jax.visualize", f"run_dir={run}", f"episode={choice}", f"out={tmp_path / choice}")
+        assert r.returncode == 0, r.stderr
+        assert (tmp_path / f"{choice}.gif").exists() and (tmp_path / f"{choice}.png").exists()
+
+
+def test_visualize_bad_input(tiny_run, tmp_path):
+    run, _ = tiny_run
+    assert_user_error(call("zson_jax.visualize", f"run_dir={run}", "episode=100000"), "the group has episodes 0..")
+    assert_user_error(call("zson_jax.visualize", f"run_dir={run}", "episode=first"), "an index, best, worst or random")
+    assert_user_error(call("zson_jax.visualize", f"run_dir={run}", "group=both"), "must be unseen or seen")
+    assert_user_error(call("zson_jax.visualize", f"run_dir={tmp_path}"), "is not a run directory")
+    assert_user_error(call("zson_jax.visualize", f"run_dir={run}", "checkpoint=7"), "checkpoint=7 not found")

@@ -16,13 +16,11 @@ import json
 import sys
 from pathlib import Path
 
-import jax
-
 from zson_jax import evaluation as EV
 from zson_jax import models
-from zson_jax.config import TrainConfig, from_saved, parse_overrides
+from zson_jax.config import TrainConfig, parse_overrides
 from zson_jax.errors import UserError, cli
-from zson_jax.run import Checkpoints, Experiment, atomic_write
+from zson_jax.run import Experiment, atomic_write, load_run
 
 
 @dataclasses.dataclass
@@ -78,25 +76,10 @@ def main(argv) -> int:
         if not ecfg.model:
             raise UserError("pass run_dir=DIR (a training run), or model=random split=SPLIT")
         return evaluate_untrained(ecfg)
+    cfg, ex, steps, step, runner = load_run(Path(ecfg.run_dir), ecfg.checkpoint)
     run_dir = Path(ecfg.run_dir)
-    if not (run_dir / "config.json").exists():
-        raise UserError(f"run_dir={ecfg.run_dir!r} is not a run directory (no config.json)")
-    try:
-        cfg = TrainConfig(**from_saved(json.loads((run_dir / "config.json").read_text())))
-    except (TypeError, ValueError) as e:
-        raise UserError(f"{run_dir / 'config.json'} is not a zson_jax training config: {e}")
     if ecfg.model and ecfg.model != cfg.model:
         raise UserError(f"model={ecfg.model} but {run_dir} holds a model={cfg.model} run (leave model= out)")
-    ex = Experiment(cfg)
-    ckpt = Checkpoints(run_dir / "checkpoints")
-    steps = ckpt.mngr.all_steps()
-    if not steps:
-        raise UserError(f"no checkpoint in {run_dir / 'checkpoints'}")
-    if ecfg.checkpoint >= 0 and ecfg.checkpoint not in steps:
-        raise UserError(f"checkpoint={ecfg.checkpoint} not found; available: {', '.join(map(str, steps))}")
-    runner = jax.jit(ex.init)(jax.random.PRNGKey(cfg.seed), ex.hp, ex.env_params)
-    step, runner, _ = ckpt.restore(runner, {"updates": 0, "episodes": 0, "env_steps": 0},
-                                   ecfg.checkpoint if ecfg.checkpoint >= 0 else None)
     per_room = ecfg.episodes_per_room or cfg.eval_episodes_per_room
     seed = cfg.eval_seed if ecfg.seed < 0 else ecfg.seed
     settings = {"checkpoint": step, "episodes_per_room": per_room, "seed": seed}
@@ -109,7 +92,8 @@ def main(argv) -> int:
     if not own:  # the run's own evaluation is written as training writes it, so it reproduces its bytes
         res["checkpoint"] = int(step)
     atomic_write(run_dir / f"eval{tag}.json", json.dumps(res, indent=1))
-    print(EV.table({f"{ex.spec.label} (checkpoint {step}, {ecfg.scenes} scenes)": res}, ex.split.name, paper=("Random", ex.spec.label)))
+    print(EV.table({f"{ex.spec.label} (checkpoint {step}, {ecfg.scenes} scenes)": res}, ex.split.name,
+                   paper=("Random", ex.spec.label)))
     print(f"wrote {run_dir / f'eval{tag}.json'}", file=sys.stderr)
     return 0
 

@@ -85,9 +85,11 @@ def make_episodes(bank: SceneBank, split: Split, episodes_per_room: int = 250, s
 
 
 @lru_cache(maxsize=None)
-def make_evaluator(model: str, opts: models.ModelOptions, env_cfg: E.EnvConfig):
+def make_evaluator(model: str, opts: models.ModelOptions, env_cfg: E.EnvConfig, trace: bool = False):
     """A jitted function (params, env_params, episodes, key) -> per-episode success and length, built (and
-    compiled, per shape) once per model, options and environment config."""
+    compiled, per shape) once per model, options and environment config. `trace`: also each step's pose
+    (before the action), action and reward, (T, n) each (the same episodes and actions: python -m
+    zson_jax.visualize draws them)."""
     spec = models.get(model)
     net = spec.build(opts)
     ecfg = model_env(env_cfg, spec)
@@ -107,18 +109,19 @@ def make_evaluator(model: str, opts: models.ModelOptions, env_cfg: E.EnvConfig):
             obs = observe(ecfg, env_params, state.pose, state.target)
             carry, logits, _ = net.apply(params, carry, obs, probs, ctx, prepared)
             action = jax.random.categorical(k, logits)
-            new, _, term, trunc, succ = jax.vmap(E.transition, in_axes=(None, None, 0, 0))(
+            new, reward, term, trunc, succ = jax.vmap(E.transition, in_axes=(None, None, 0, 0))(
                 ecfg, env_params, state, action)
+            step = (state.pose, action, reward) if trace else None
             state = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
             success = success | (active & succ)
             length = length + active
             active = active & ~(term | trunc)
-            return (state, carry, jax.nn.softmax(logits), active, success, length, key), None
+            return (state, carry, jax.nn.softmax(logits), active, success, length, key), step
 
         init = (state, spec.initial_carry(n), jnp.zeros((n, NUM_ACTIONS)), jnp.ones(n, bool), jnp.zeros(n, bool),
                 jnp.zeros(n, jnp.int32), key)
-        (_, _, _, _, success, length, _), _ = jax.lax.scan(body, init, None, length=T)
-        return success, length
+        (_, _, _, _, success, length, _), steps = jax.lax.scan(body, init, None, length=T)
+        return (success, length, steps) if trace else (success, length)
 
     return jax.jit(run)
 
@@ -167,15 +170,18 @@ def table(rows: dict, split_name: str, paper=("Random", "SSNet")) -> str:
     return "\n".join(lines)
 
 
-def evaluate(params, model: str, opts: models.ModelOptions, env_cfg, env_params, episodes, seed=0):
-    # The evaluator ignores rewards, and Random the model options: one compiled evaluator serves them all.
-    env_cfg = dataclasses.replace(env_cfg, partial_reward=True)
+def evaluate(params, model: str, opts: models.ModelOptions, env_cfg, env_params, episodes, seed=0, trace=False):
+    """Per-episode success and length (numpy); with `trace`, also {"pose", "action", "reward"}: (T, n) each."""
+    if not trace:  # the evaluator ignores rewards, and Random the model options: one compiled evaluator serves all
+        env_cfg = dataclasses.replace(env_cfg, partial_reward=True)
     if not models.get(model).trainable:
         opts = models.ModelOptions(num_rows=opts.num_rows)
-    fn = make_evaluator(model, opts, env_cfg)
+    fn = make_evaluator(model, opts, env_cfg, trace)
     ep = {k: jnp.asarray(v) for k, v in episodes.items()}
-    success, length = fn(params, env_params, ep, jax.random.key(seed))
-    return np.asarray(success), np.asarray(length)
+    out = jax.device_get(fn(params, env_params, ep, jax.random.key(seed)))
+    if trace:
+        return np.asarray(out[0]), np.asarray(out[1]), dict(zip(("pose", "action", "reward"), map(np.asarray, out[2])))
+    return np.asarray(out[0]), np.asarray(out[1])
 
 
 def save_episodes(path: Path, episodes: dict):

@@ -126,6 +126,28 @@ class Checkpoints:
         return step, runner, {k: v.item() for k, v in tree["host"].items()}
 
 
+def load_run(run_dir: Path, checkpoint: int = -1):
+    """A training run's directory -> (config, Experiment, its checkpoint steps, the restored step, the runner at
+    that step; -1: the latest). UserError for a directory that holds no run or no such checkpoint."""
+    if not (run_dir / "config.json").exists():
+        raise UserError(f"run_dir={str(run_dir)!r} is not a run directory (no config.json)")
+    try:
+        cfg = TrainConfig(**from_saved(json.loads((run_dir / "config.json").read_text())))
+    except (TypeError, ValueError) as e:
+        raise UserError(f"{run_dir / 'config.json'} is not a zson_jax training config: {e}")
+    ex = Experiment(cfg)
+    ckpt = Checkpoints(run_dir / "checkpoints")
+    steps = ckpt.mngr.all_steps()
+    if not steps:
+        raise UserError(f"no checkpoint in {run_dir / 'checkpoints'}")
+    if checkpoint >= 0 and checkpoint not in steps:
+        raise UserError(f"checkpoint={checkpoint} not found; available: {', '.join(map(str, steps))}")
+    runner = jax.jit(ex.init)(jax.random.PRNGKey(cfg.seed), ex.hp, ex.env_params)
+    step, runner, _ = ckpt.restore(runner, {"updates": 0, "episodes": 0, "env_steps": 0},
+                                   checkpoint if checkpoint >= 0 else None)
+    return cfg, ex, list(steps), step, runner
+
+
 def check_out_dir(cfg: TrainConfig):
     """What preparing cfg.out_dir would write, decided without writing: None for a new run directory, else the
     config.json of the resumed run as this resume sets it. UserError if the directory holds a run and resume
