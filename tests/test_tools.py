@@ -2,6 +2,7 @@
 
 import json
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from PIL import Image
@@ -110,3 +111,71 @@ def test_visualize_bad_input(tiny_run, tmp_path):
     assert_user_error(call("zson_jax.visualize", f"run_dir={run}", "group=both"), "must be unseen or seen")
     assert_user_error(call("zson_jax.visualize", f"run_dir={tmp_path}"), "is not a run directory")
     assert_user_error(call("zson_jax.visualize", f"run_dir={run}", "checkpoint=7"), "checkpoint=7 not found")
+
+
+def test_any_target_visibility_L_and_masked_row(bank):
+    """target=CLASS's tables: the visibility from the compiled detections equals the geometry's; L is 1 exactly
+    where the class is seen and a shortest path elsewhere; the class's input row is masked unless kept."""
+    from zson_jax import any_target as AT
+    from zson_jax import env as E
+    from zson_jax.config import TrainConfig
+    from zson_jax.ithor import read_package
+    from zson_jax.run import Experiment
+    from zson_jax.vocab import VOCAB_INDEX
+
+    b, info = bank
+    raw = read_package()
+    ex = Experiment(TrainConfig(split="18_4"), bank_info=bank)
+    vis = AT.visibility("Microwave", b, info, raw)
+    np.testing.assert_array_equal(vis, AT.visibility("Microwave", b, info, raw, geometry=True))
+    assert vis.any()
+    p, found = AT.target_params(ex, "Microwave", False, raw)
+    kitchens = [s for s in np.array(info["scenes"])[found]]
+    assert kitchens and all(int(s[9:]) in range(21, 31) for s in kitchens)  # test kitchens only
+    L = np.asarray(p.bank.L)[:, AT.SLOT]
+    np.testing.assert_array_equal(L == 1, vis)
+    nxt = np.asarray(b.next_pose)
+    reach = L < 32000
+    assert (L[reach & ~vis] == 1 + L[nxt[reach & ~vis]].min(1)).all()  # Bellman's equation of the path
+    kept, _ = AT.target_params(ex, "Microwave", True, raw)
+    r = list(ex.split.rows).index(VOCAB_INDEX["Microwave"])
+    pose = jnp.int32(np.flatnonzero(vis)[0])
+    new = jnp.int32(AT.NEW)
+    masked_obs = np.asarray(E.observe(p, pose, new, kernel=True))
+    kept_obs = np.asarray(E.observe(kept, pose, new, kernel=True))
+    np.testing.assert_array_equal(masked_obs, np.asarray(E.observe(p, pose, new)))  # kernel == XLA path
+    assert kept_obs[r, 0] == 1.0 and (masked_obs[r, :4] == 0).all()
+    assert masked_obs[r, 4] == kept_obs[r, 4] == pytest.approx(1.0, abs=1e-6)  # its own CS is 1
+    others = np.arange(len(masked_obs)) != r
+    np.testing.assert_array_equal(masked_obs[others], kept_obs[others])
+
+
+def test_evaluate_target_and_own_word_vectors(tmp_path):
+    """A run trained with a made-up word file, then evaluated zero-shot on Faucet: a type outside the detection
+    vocabulary whose word the file has (its visibility from the geometry)."""
+    from zson_jax.embeddings import split_camel
+    from zson_jax.vocab import TARGETS, VOCAB
+
+    rng = np.random.default_rng(0)
+    words = sorted({w for n in (*VOCAB, *TARGETS, "Faucet") for w in split_camel(n)})
+    glove = tmp_path / "mine.8d.txt"
+    glove.write_text("".join(f"{w} {' '.join(f'{x:.5f}' for x in rng.normal(size=8))}\n" for w in words))
+    run = tmp_path / "run"
+    r = call("zson_jax.train", *TINY, "total_episodes=30", f"glove={glove}", f"out_dir={run}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = call("zson_jax.evaluate", f"run_dir={run}", "target=Faucet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((run / "eval_target=Faucet.json").read_text())
+    assert res["target"] == "Faucet" and set(res) >= {"Faucet", "found_in", "checkpoint"}
+    rooms = res["Faucet"]["by_room"]
+    assert set(rooms) <= {"Kitchen", "Bathroom"} and res["Faucet"]["L>=1"]["episodes"] == 2 * len(rooms)
+    assert all(int(s[9:]) % 100 > 20 for s in res["found_in"])
+    eps = json.loads((run / "episodes_target=Faucet.json").read_text())
+    assert set(eps["slot"]) == {6} and min(eps["L"]) >= 1
+    assert_user_error(call("zson_jax.evaluate", f"run_dir={run}", "target=Faucett"), "did you mean: Faucet")
+    assert_user_error(call("zson_jax.evaluate", f"run_dir={run}", "target=Toaster", "keep_target_row=true"),
+                      "Toaster is an unseen class of the split")
+    assert_user_error(call("zson_jax.evaluate", f"run_dir={run}", "keep_target_row=true"), "applies with target=")
+    glove.write_text("".join(ln + "\n" for ln in glove.read_text().splitlines() if not ln.startswith("faucet ")))
+    # (the run's word file changed: its vector for Faucet is gone)
+    assert_user_error(call("zson_jax.evaluate", f"run_dir={run}", "target=Faucet"), "lacks class 'Faucet'")

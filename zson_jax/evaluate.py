@@ -16,6 +16,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from zson_jax import evaluation as EV
 from zson_jax import models
 from zson_jax.config import TrainConfig, parse_overrides
@@ -33,11 +35,14 @@ class EvalConfig:
     episodes_per_room: int = 0  # 0: the run's eval_episodes_per_room (250 without a run)
     seed: int = -1  # fixes the episode list and the sampled actions; -1: the run's eval_seed (0 without a run)
     scenes: str = "test"  # test: the 40 test scenes; val: the validation scenes (vocab.VAL_SCENES)
+    target: str = ""  # any AI2-THOR object type: zero-shot to it alone (one group named after it)
+    keep_target_row: bool = False  # with target=: leave its detections in the input (an open-vocabulary detector)
 
 
 def suffix(settings: dict, own: dict) -> str:
     """'' for a run's own evaluation (settings equal to `own`), else '_key=value,...' of those that differ."""
-    differ = [f"{k}={v}" for k, v in settings.items() if v != own[k]]
+    text = lambda v: str(v).lower() if isinstance(v, bool) else str(v)  # noqa: E731  (as typed: true, not True)
+    differ = [f"{k}={text(v)}" for k, v in settings.items() if v != own[k]]
     return "_" + ",".join(differ) if differ else ""
 
 
@@ -69,6 +74,34 @@ def evaluate_untrained(ecfg: EvalConfig) -> int:
     return 0
 
 
+def evaluate_target(ecfg: EvalConfig, cfg, ex, steps, step, runner, per_room: int, seed: int) -> int:
+    """Zero-shot to one object type (any_target.py): eval_target=NAME[,...].json beside the run's own files."""
+    from zson_jax import any_target as AT
+    from zson_jax.ithor import read_package
+
+    name = ecfg.target
+    params, found = AT.target_params(ex, name, ecfg.keep_target_row, read_package(), ecfg.scenes)
+    episodes = AT.episodes(ex.bank, found, np.asarray(params.bank.L)[:, AT.SLOT], per_room, seed)
+    s, n = EV.evaluate(runner.params, cfg.model, ex.static.model_options, ex.env_cfg, params, episodes, seed)
+    res = EV.metrics(episodes, s, n, ex.split, groups=(name,))
+    res.update(model=cfg.model, target=name, keep_target_row=ecfg.keep_target_row, checkpoint=int(step),
+               scenes=ecfg.scenes, found_in=[ex.info["scenes"][i] for i in np.flatnonzero(found)])
+    settings = {"scenes": ecfg.scenes, "target": name, "keep_target_row": ecfg.keep_target_row, "checkpoint": step,
+                "episodes_per_room": per_room, "seed": seed}
+    tag = suffix(settings, {"scenes": "test", "target": None, "keep_target_row": False, "checkpoint": max(steps),
+                            "episodes_per_room": cfg.eval_episodes_per_room, "seed": cfg.eval_seed})
+    run_dir = Path(ecfg.run_dir)
+    EV.save_episodes(run_dir / f"episodes{tag}.json", episodes)
+    atomic_write(run_dir / f"eval{tag}.json", json.dumps(res, indent=1))
+    r1, r5 = res[name]["L>=1"], res[name]["L>=5"]
+    cell = lambda r: f"{r['SR']:.1f} / {r['SPL']:.1f}" if r["SR"] is not None else "-"  # noqa: E731
+    print(f"| model | {name} L>=1 SR / SPL | {name} L>=5 SR / SPL | episodes |\n|---|---|---|---|\n"
+          f"| {ex.spec.label} (checkpoint {step}{', row kept' if ecfg.keep_target_row else ''}) | {cell(r1)} | "
+          f"{cell(r5)} | {r1['episodes']} |")
+    print(f"wrote {run_dir / f'eval{tag}.json'}", file=sys.stderr)
+    return 0
+
+
 @cli
 def main(argv) -> int:
     ecfg = parse_overrides(EvalConfig, argv)
@@ -82,6 +115,10 @@ def main(argv) -> int:
         raise UserError(f"model={ecfg.model} but {run_dir} holds a model={cfg.model} run (leave model= out)")
     per_room = ecfg.episodes_per_room or cfg.eval_episodes_per_room
     seed = cfg.eval_seed if ecfg.seed < 0 else ecfg.seed
+    if ecfg.target:
+        return evaluate_target(ecfg, cfg, ex, steps, step, runner, per_room, seed)
+    if ecfg.keep_target_row:
+        raise UserError("keep_target_row=true applies with target=CLASS")
     settings = {"checkpoint": step, "episodes_per_room": per_room, "seed": seed}
     own_settings = {"checkpoint": max(steps), "episodes_per_room": cfg.eval_episodes_per_room, "seed": cfg.eval_seed}
     own = settings == own_settings

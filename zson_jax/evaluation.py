@@ -126,12 +126,14 @@ def make_evaluator(model: str, opts: models.ModelOptions, env_cfg: E.EnvConfig, 
     return jax.jit(run)
 
 
-def metrics(episodes: dict, success: np.ndarray, length: np.ndarray, split: Split) -> dict:
+def metrics(episodes: dict, success: np.ndarray, length: np.ndarray, split: Split, groups=GROUPS) -> dict:
+    """eval.json's dict: per group (episodes["group"] indexes `groups`), SR and SPL over all episodes (L>=1), over
+    those with L>=5, and per room type."""
     out = {"split": split.name, "unseen_classes": list(split.unseen)}
     S = np.asarray(success, float)
     L = episodes["L"].astype(float)
     spl = S * L / np.maximum(L, np.asarray(length, float))
-    for g, group in enumerate(GROUPS):
+    for g, group in enumerate(groups):
         m = episodes["group"] == g
         if not m.any():
             out[group] = None
