@@ -179,3 +179,51 @@ def test_evaluate_target_and_own_word_vectors(tmp_path):
     glove.write_text("".join(ln + "\n" for ln in glove.read_text().splitlines() if not ln.startswith("faucet ")))
     # (the run's word file changed: its vector for Faucet is gone)
     assert_user_error(call("zson_jax.evaluate", f"run_dir={run}", "target=Faucet"), "lacks class 'Faucet'")
+
+
+def test_export_offline_reads_back_as_the_bank(bank, tmp_path):
+    """The exported files, read back as the released code reads them (networkx's node-link graph, the
+    objects_bb boxes through the release's list_from_raw_obj formula), equal the bank's pose graph, visibility
+    and detection features."""
+    import networkx as nx
+
+    from zson_jax.vocab import VOCAB, vocab_class
+
+    from zson_jax.ithor import read_package
+
+    b, info = bank
+    raw = read_package()
+    scenes = ["FloorPlan1", "FloorPlan402"]
+    r = call("zson_jax.scenes.__main__", "export-offline", f"out={tmp_path}", f"scenes={','.join(scenes)}")
+    assert r.returncode == 0, r.stderr
+    for name in scenes:
+        s = info["scenes"].index(name)
+        d = tmp_path / name
+        off, n = int(b.pose_offset[s]), int(b.num_poses[s])
+        grid = json.loads((d / "grid.json").read_text())
+        pos_off = off // 16
+        xz = np.asarray(b.positions)[pos_off:pos_off + n // 16]
+        np.testing.assert_allclose([[g["x"], g["z"]] for g in grid], xz, atol=1e-6)
+        names = [f"{x:0.2f}|{z:0.2f}|{45 * r}|{30 * h}" for x, z in xz for r in range(8) for h in range(2)]
+        index = {k: i for i, k in enumerate(names)}
+        graph = nx.node_link_graph(json.loads((d / "graph.json").read_text()), edges="links")
+        assert graph.is_directed() and graph.number_of_nodes() == n
+        got = {(index[u], index[v]) for u, v in graph.edges()}
+        nxt = np.asarray(b.next_pose)[off:off + n] - off
+        want = {(p, int(q)) for p in range(n) for q in nxt[p, :5] if q != p}
+        assert got == want
+        vmap = json.loads((d / "visible_object_map.json").read_text())
+        types = {o.object_id: o.object_type for o in raw[name].objects}
+        det = np.asarray(b.det_class)[off:off + n]
+        for c in np.unique(det[det >= 0]):
+            states = {index[st] for oid, sts in vmap.items() if vocab_class(types[oid]) == c for st in sts}
+            assert states == set(np.flatnonzero((det == c).any(1))), VOCAB[c]
+        bb = json.loads((d / "objects_bb.json").read_text())
+        feat = np.asarray(b.det_feat)[off:off + n]
+        for p in range(0, n, 7):
+            for k in np.flatnonzero(det[p] >= 0):
+                v = [x for t, boxes in bb[names[p]].items() if vocab_class(t) == det[p, k] for x in boxes]
+                x1, y1, x2, y2 = v[0::4], v[1::4], v[2::4], v[3::4]
+                ref = [np.sum(x1 + x2) / len(x1 + x2) / 300, np.sum(y1 + y2) / len(y1 + y2) / 300,
+                       abs(max(x2) - min(x1)) * abs(max(y2) - min(y1)) / 300 / 300]
+                np.testing.assert_allclose(ref, feat[p, k], atol=2e-3)
