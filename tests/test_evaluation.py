@@ -22,7 +22,9 @@ LEFT = 1
 def test_episode_list_follows_the_protocol(bank, split_name, scenes):
     b, info = bank
     split = parse_split(split_name)
-    pool = EV.scene_pool(info["scenes"], scenes)
+    pool = EV.scene_pool(b, scenes)
+    want = TEST_SCENES if scenes == "test" else VAL_SCENES  # the generic rule gives the named iTHOR sets
+    assert set(np.array(info["scenes"])[pool]) == set(want)
     ep = EV.make_episodes(b, split, episodes_per_room=30, seed=0, pool=pool)
     names = np.array(info["scenes"])[ep["scene"]]
     assert np.isin(names, TEST_SCENES if scenes == "test" else VAL_SCENES).all()

@@ -148,7 +148,7 @@ def test_bank_cache_reused_rebuilt_when_damaged_and_invalidated_by_its_inputs(tm
     package = tmp_path / "objects.json.gz"
     package.write_bytes(b"first")
     bank, info = SC.load_bank(package)
-    assert len(builds) == 1 and info == tiny[1]
+    assert len(builds) == 1 and info == dict(tiny[1], package=str(package))
     [cached] = (tmp_path / "cache").glob("bank-*.npz")
     again, info2 = SC.load_bank(package)  # from the cache: no compile, the same arrays
     assert len(builds) == 1 and info2 == info

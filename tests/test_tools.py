@@ -227,3 +227,78 @@ def test_export_offline_reads_back_as_the_bank(bank, tmp_path):
                 ref = [np.sum(x1 + x2) / len(x1 + x2) / 300, np.sum(y1 + y2) / len(y1 + y2) / 300,
                        abs(max(x2) - min(x1)) * abs(max(y2) - min(y1)) / 300 / 300]
                 np.testing.assert_allclose(ref, feat[p, k], atol=2e-3)
+
+
+def dump_metadata(raw_scene):
+    """A RawScene back as AI2-THOR's event.metadata["objects"] list (a Floor object bounds the room)."""
+    vec = lambda v: {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}  # noqa: E731
+    objs = [{"objectId": o.object_id, "objectType": o.object_type, "position": vec(o.position),
+             "axisAlignedBoundingBox": {"center": vec(o.center), "size": vec(o.size)}, "openable": o.openable,
+             "isOpen": o.is_open, "parentReceptacles": list(o.parents)} for o in raw_scene.objects]
+    lo, hi = raw_scene.floor_lo, raw_scene.floor_hi
+    objs.append({"objectId": "Floor|+00.00|+00.00|+00.00", "objectType": "Floor",
+                 "axisAlignedBoundingBox": {"center": vec((lo + hi) / 2), "size": vec(hi - lo)}})
+    return objs
+
+
+def test_scenes_import_trains_and_evaluates_on_own_houses(bank, tmp_path):
+    """Four iTHOR floorplans dumped as a user would (object metadata, GetReachablePositions lists) under other
+    names: the imported bank compiles them to the same pose graphs and detections, and trains and evaluates."""
+    from zson_jax.ithor import read_package
+    from zson_jax.scenes import load_bank
+
+    b, info = bank
+    raw = read_package()
+    objects, reach = tmp_path / "objects", tmp_path / "reachable"
+    objects.mkdir()
+    reach.mkdir()
+    source = {"HouseA": ("FloorPlan1", "Kitchen", "train"), "HouseB": ("FloorPlan21", "Kitchen", "test"),
+              "HouseC": ("FloorPlan401", "Bathroom", "train"), "HouseD": ("FloorPlan421", "Bathroom", "test")}
+    for name, (fp, room, split) in source.items():
+        sc = raw[fp]
+        (objects / f"{name}.json").write_text(json.dumps(dump_metadata(sc)))
+        pts = sc.reachable_alfred if sc.reachable_allenact is None else np.concatenate(
+            [sc.reachable_alfred, sc.reachable_allenact])
+        (reach / f"{name}.json").write_text(json.dumps([{"x": float(x), "y": 0.9, "z": float(z)} for x, z in pts]))
+    rooms = tmp_path / "rooms.json"
+    rooms.write_text(json.dumps({n: {"room": r, "split": s} for n, (_, r, s) in source.items()}))
+    out = tmp_path / "houses.json.gz"
+    args = [f"objects={objects}", f"reachable={reach}", f"out={out}", f"rooms={rooms}"]
+    r = call("zson_jax.scenes.__main__", "import", *args)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1])["scenes"] == 4
+    mine, minfo = load_bank(out)
+    assert minfo["scenes"] == ["HouseA", "HouseB", "HouseC", "HouseD"]
+    np.testing.assert_array_equal(np.asarray(mine.is_train), [True, False, True, False])
+    for i, (name, (fp, _, _)) in enumerate(source.items()):
+        s = info["scenes"].index(fp)
+        o, n = int(b.pose_offset[s]), int(b.num_poses[s])
+        mo = int(mine.pose_offset[i])
+        assert int(mine.num_poses[i]) == n
+        np.testing.assert_array_equal(np.asarray(mine.next_pose)[mo:mo + n] - mo, np.asarray(b.next_pose)[o:o + n] - o)
+        km = mine.det_class.shape[1]  # the imported bank's own width (the most detections of one of its poses)
+        np.testing.assert_array_equal(np.asarray(mine.det_class)[mo:mo + n], np.asarray(b.det_class)[o:o + n, :km])
+        assert (np.asarray(b.det_class)[o:o + n, km:] == -1).all()
+        np.testing.assert_array_equal(np.asarray(mine.success)[mo:mo + n], np.asarray(b.success)[o:o + n])
+    run = tmp_path / "run"
+    r = call("zson_jax.train", *TINY, "total_episodes=30", f"bank={out}", f"out_dir={run}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((run / "eval.json").read_text())
+    assert set(res["seen"]["by_room"]) <= {"Kitchen", "Bathroom"} and res["seen"]["L>=1"]["episodes"] == 4
+    eps = json.loads((run / "episodes.json").read_text())
+    assert set(eps["scene"]) <= {1, 3}  # the test houses
+    # malformed input: one line naming the file and the field
+    (objects / "HouseE.json").write_text(json.dumps(dump_metadata(raw["FloorPlan2"])))
+    assert_user_error(call("zson_jax.scenes.__main__", "import", *args), "scene HouseE: its room type and split")
+    rooms.write_text(json.dumps({**{n: {"room": r, "split": s} for n, (_, r, s) in source.items()},
+                                 "HouseE": {"room": "Kitchen", "split": "train"}}))
+    assert_user_error(call("zson_jax.scenes.__main__", "import", *args), "no reachable positions for HouseE")
+    (reach / "HouseE.json").write_text('[{"x": 0.1, "z": 0.2}]')
+    assert_user_error(call("zson_jax.scenes.__main__", "import", *args), "off-grid points")
+    (reach / "HouseE.json").write_text('[{"x": 0.25}]')
+    assert_user_error(call("zson_jax.scenes.__main__", "import", *args),
+                      f"malformed reachable file {reach / 'HouseE.json'}")
+    (objects / "HouseE.json").write_text(json.dumps([{"objectId": "x", "objectType": "Mug"}]))
+    assert_user_error(call("zson_jax.scenes.__main__", "import", *args),
+                      f"malformed scene metadata {objects / 'HouseE.json'}: object 0 lacks objectId, objectType or "
+                      "axisAlignedBoundingBox")

@@ -16,10 +16,10 @@ import numpy as np
 
 from zson_jax.embeddings import class_matrix
 from zson_jax.errors import UserError, closest
-from zson_jax.evaluation import MAX_STEPS
+from zson_jax.evaluation import MAX_STEPS, scene_pool
 from zson_jax.scenes import NUM_HOR, NUM_ROT, UNREACHABLE, SceneGeometry, clean_positions, pose_index, \
     shortest_paths, usable_objects
-from zson_jax.vocab import ALIASES, ROOM_TYPES, SCENE_SETS, TARGETS, VOCAB, VOCAB_INDEX, vocab_class
+from zson_jax.vocab import ALIASES, ROOM_TYPES, TARGETS, VOCAB, VOCAB_INDEX, vocab_class
 
 NEW = len(TARGETS)  # the class's target index
 SLOT = 6  # its target slot (the rooms have at most 6)
@@ -37,11 +37,11 @@ def visibility(name: str, bank, info: dict, raw_scenes: dict, scenes: str = "tes
         raise UserError(f"unknown object type {name!r}: not in the scenes' metadata nor the vocabulary"
                         + closest(name, types))
     vis = np.zeros(len(np.asarray(bank.next_pose)), bool)
-    pool = SCENE_SETS[scenes]
+    pool = scene_pool(bank, scenes)
     c = vocab_class(name)
     offsets, counts = np.asarray(bank.pose_offset), np.asarray(bank.num_poses)
     for s, scene in enumerate(info["scenes"]):
-        if scene not in pool:
+        if not pool[s]:
             continue
         sl = slice(offsets[s], offsets[s] + counts[s])
         if c >= 0 and not geometry:  # a detection class: the compiled detections hold its visibility

@@ -37,6 +37,7 @@ class TrainConfig:
     eval_seed: int = 0  # fixes the evaluation episode list
     devices: int = 1  # data parallelism: shard the environments over this many devices (0: all)
     glove: str = ""  # a GloVe text file; empty: the packaged 106 vectors
+    bank: str = ""  # a scene file of `python -m zson_jax.scenes import`; empty: the packaged 120 iTHOR scenes
     out_dir: str = "runs/default"
     resume: bool = False
     preset: str = ""  # "quick": the README's short run
@@ -50,7 +51,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 # Keys added after runs were recorded, with the value those runs used (their config.json lacks the key).
-LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test"}
+LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": ""}
 
 
 def from_saved(saved: dict) -> dict:

@@ -65,6 +65,8 @@ class EnvParams:
     cs_max: jax.Array  # (N, 22) largest cosine similarity to each target among the kept rows visible at a pose
     room_scenes: jax.Array  # (4, 20) training scenes of each room type usable for training, padded
     room_num_scenes: jax.Array  # (4,)
+    room_ids: jax.Array  # (4,) the room types with training scenes, padded (an imported scene set may lack some)
+    num_rooms: jax.Array  # () how many
     slot_ok: jax.Array  # (S, 6) bool: slot is a seen target whose success is reachable
     partial_reward_scale: jax.Array  # () float, traced so that sweeps can vary it
     extra: dict = struct.field(default_factory=dict)  # per-split tables of one model (ModelSpec.tables)
@@ -84,19 +86,23 @@ class EnvState:
 
 
 def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_path=None, train=True,
-                tables=None) -> EnvParams:
+                tables=None, package=None) -> EnvParams:
     """Device arrays for a split. `train=False` gives the same params with the slot mask of the test scenes.
-    `tables(bank, split, glove_path)`: a model's own per-split arrays (ModelSpec.tables), kept in `extra`."""
+    `tables(bank, split, glove_path, package)`: a model's own per-split arrays (ModelSpec.tables), kept in
+    `extra`; `package`: the scene file the bank was compiled from (None: the packaged one)."""
     cos = cosine_matrix(glove_path)[list(split.rows)]
     row_of_vocab = -np.ones(102, np.int32)
     row_of_vocab[list(split.rows)] = np.arange(len(split.rows))
     seen = np.array([[t >= 0 and TARGETS[t] in split.seen for t in row] for row in np.asarray(bank.target_id)])
     slot_ok = seen & np.asarray(bank.target_ok)
     usable = slot_ok.any(1) & (np.asarray(bank.is_train) == train)
-    room_scenes = np.zeros((len(ROOM_TYPES), 30), np.int32)
+    if not usable.any():
+        raise UserError(f"no {'training' if train else 'test'} scene has a seen target of split {split.name} that can "
+                        f"be found")
+    per_room = [np.flatnonzero(usable & (np.asarray(bank.room) == r)) for r in range(len(ROOM_TYPES))]
+    room_scenes = np.zeros((len(ROOM_TYPES), max(max(len(i) for i in per_room), 1)), np.int32)
     counts = np.zeros(len(ROOM_TYPES), np.int32)
-    for r in range(len(ROOM_TYPES)):
-        idx = np.flatnonzero(usable & (np.asarray(bank.room) == r))
+    for r, idx in enumerate(per_room):
         room_scenes[r, :len(idx)] = idx
         counts[r] = len(idx)
     # Invert the per-pose detection lists once so that building an observation is one gather of a 4-float
@@ -133,10 +139,13 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
                      row_of_vocab=dev(row_of_vocab), row_slot=dev(row_slot), slot_feat=dev(slot_feat),
                      det_offset=dev(det_offset), det_row=dev(det_row), det_feat=dev(det_feat),
                      obs_template=dev(obs_template),
-                     cs_max=dev(cs_max), room_scenes=dev(room_scenes[:, :counts.max()]),
+                     cs_max=dev(cs_max), room_scenes=dev(room_scenes),
                      room_num_scenes=dev(counts), slot_ok=dev(slot_ok),
+                     room_ids=dev(np.pad(np.flatnonzero(counts), (0, len(ROOM_TYPES) - int((counts > 0).sum())))
+                                  .astype(np.int32)),
+                     num_rooms=dev(np.int32((counts > 0).sum())),
                      partial_reward_scale=jnp.asarray(partial_reward_scale, jnp.float32),
-                     extra=jax.tree.map(jnp.asarray, tables(bank, split, glove_path)) if tables else {})
+                     extra=jax.tree.map(jnp.asarray, tables(bank, split, glove_path, package)) if tables else {})
 
 
 def use_kernel(cfg: EnvConfig) -> bool:
@@ -247,7 +256,7 @@ def reset(cfg: EnvConfig, params: EnvParams, key):
 def reset_from_words(cfg: EnvConfig, params: EnvParams, w):
     """`reset` from RESET_WORDS random words: no key splits, as this runs for every environment at every step
     (auto-reset by select). Each choice is uniform (`uniform_index`)."""
-    room = uniform_index(w[0], len(ROOM_TYPES))
+    room = params.room_ids[uniform_index(w[0], params.num_rooms)]
     rot = (w[0] % NUM_ROT).astype(jnp.int32)  # the low bits; the room took the high ones
     scene = params.room_scenes[room, uniform_index(w[1], params.room_num_scenes[room])]
     ok = params.slot_ok[scene]

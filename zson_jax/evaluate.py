@@ -80,7 +80,8 @@ def evaluate_target(ecfg: EvalConfig, cfg, ex, steps, step, runner, per_room: in
     from zson_jax.ithor import read_package
 
     name = ecfg.target
-    params, found = AT.target_params(ex, name, ecfg.keep_target_row, read_package(), ecfg.scenes)
+    params, found = AT.target_params(ex, name, ecfg.keep_target_row, read_package(ex.info["package"]),
+                                    ecfg.scenes)
     episodes = AT.episodes(ex.bank, found, np.asarray(params.bank.L)[:, AT.SLOT], per_room, seed)
     s, n = EV.evaluate(runner.params, cfg.model, ex.static.model_options, ex.env_cfg, params, episodes, seed)
     res = EV.metrics(episodes, s, n, ex.split, groups=(name,))

@@ -44,9 +44,19 @@ PAPER = {
 }
 
 
-def scene_pool(scene_names, scenes: str = "test") -> np.ndarray:
-    """(S,) bool: which of the bank's scenes (named in its info["scenes"]) belong to the set `scenes`."""
-    return np.array([n in SCENE_SETS[scenes] for n in scene_names])
+def scene_pool(bank: SceneBank, scenes: str = "test") -> np.ndarray:
+    """(S,) bool: the bank's scenes of the set `scenes`: test, its test scenes; val, the last quarter (rounded up)
+    of each room type's training scenes in the bank's order (for iTHOR, vocab.VAL_SCENES: FloorPlan 16-20 ...)."""
+    if scenes not in SCENE_SETS:
+        raise ValueError(f"scenes={scenes!r}")
+    is_train, room = np.asarray(bank.is_train), np.asarray(bank.room)
+    if scenes == "test":
+        return ~is_train
+    pool = np.zeros(len(is_train), bool)
+    for r in range(len(ROOM_TYPES)):
+        idx = np.flatnonzero(is_train & (room == r))
+        pool[idx[len(idx) - -(-len(idx) // 4):]] = True
+    return pool
 
 
 def scenes_tag(scenes: str) -> str:

@@ -17,11 +17,12 @@ from pathlib import Path
 import numpy as np
 
 from zson_jax.errors import UserError
-from zson_jax.vocab import ALL_SCENES, room_of_scene
+from zson_jax.vocab import ALL_SCENES, ROOM_TYPES, TRAIN_SCENES, room_of_scene
 
 GRID = 0.25  # metres between reachable positions
 PACKAGE_FILE = "ithor_scenes.json.gz"
-PACKAGE_FORMAT = 1
+PACKAGE_FORMAT = 1  # the packaged iTHOR file: the 120 floorplans, room and split from their names
+IMPORT_FORMAT = 2  # `python -m zson_jax.scenes import`: any scenes, each with its room type and split
 
 
 @dataclasses.dataclass
@@ -52,10 +53,16 @@ class RawScene:
     floor_hi: np.ndarray
     reachable_alfred: np.ndarray  # (P, 2) x, z on the grid
     reachable_allenact: np.ndarray | None  # (P, 2) or None (scenes 26-30 of each room type)
+    room_type: str | None = None  # an imported scene's room type; None: from the iTHOR name
+    split: str | None = None  # an imported scene's "train" or "test"; None: from the iTHOR name
 
     @property
     def room(self) -> str:
-        return room_of_scene(self.name)
+        return self.room_type or room_of_scene(self.name)
+
+    @property
+    def is_train(self) -> bool:
+        return self.split == "train" if self.split else self.name in TRAIN_SCENES
 
 
 def _vec3(d, where):
@@ -129,6 +136,43 @@ def load_raw_scene(raw_dir: str | Path, scene: str) -> RawScene:
     return RawScene(scene, objects, flo, fhi, alfred, allen)
 
 
+# --- user scenes: AI2-THOR dumps of any houses (`python -m zson_jax.scenes import`) ----------------------
+
+def read_reachable(path: Path) -> np.ndarray:
+    """A reachable-position file: JSON (GetReachablePositions' list of {x, y, z}, a list of [x, z] pairs, or
+    {"points_xz": ...}) or .npy ((P, 2) x, z) -> (P, 2) on the 0.25 m grid."""
+    try:
+        if path.suffix == ".npy":
+            pts = np.load(path)
+        else:
+            doc = json.loads(path.read_text())
+            if isinstance(doc, dict):
+                doc = doc.get("points_xz", doc.get("positions"))
+            if isinstance(doc, list) and doc and isinstance(doc[0], dict):
+                pts = [[float(p["x"]), float(p["z"])] for p in doc]
+            else:
+                pts = doc
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise UserError(f"malformed reachable file {path}: {e} (expected a list of {{x, y, z}} or [x, z])")
+    try:
+        pts = np.asarray(pts, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise UserError(f"malformed reachable file {path}: expected a list of {{x, y, z}} or [x, z]")
+    return check_grid(pts, str(path))
+
+
+def import_scene(name: str, objects_file: Path, reachable_file: Path, room: str, split: str) -> RawScene:
+    """One user scene from its object-metadata dump (event.metadata["objects"], or the whole metadata dict)."""
+    try:
+        meta = json.loads(objects_file.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise UserError(f"cannot read scene metadata {objects_file}: {e}")
+    if isinstance(meta, dict) and "objects" in meta:
+        meta = meta["objects"]
+    objects, (flo, fhi) = parse_objects(meta, str(objects_file))
+    return RawScene(name, objects, flo, fhi, read_reachable(reachable_file), None, room, split)
+
+
 # --- the packaged compact file --------------------------------------------------------------------------
 
 def _r(x):
@@ -136,7 +180,8 @@ def _r(x):
 
 
 def scene_to_json(s: RawScene) -> dict:
-    return {
+    extra = {"room": s.room_type, "split": s.split} if s.room_type else {}
+    return {**extra,
         "floor": [_r(s.floor_lo), _r(s.floor_hi)],
         "objects": [[o.object_id, o.object_type, _r(o.center), _r(o.size), int(o.openable), int(o.is_open),
                      list(o.parents), _r(o.position)] for o in s.objects],
@@ -153,13 +198,14 @@ def scene_from_json(name: str, d: dict, where: str) -> RawScene:
         allen = d["reachable_allenact"]
         return RawScene(name, objects, np.array(d["floor"][0], float), np.array(d["floor"][1], float),
                         np.array(d["reachable_alfred"], float).reshape(-1, 2) * GRID,
-                        None if allen is None else np.array(allen, float).reshape(-1, 2) * GRID)
+                        None if allen is None else np.array(allen, float).reshape(-1, 2) * GRID,
+                        d.get("room"), d.get("split"))
     except (KeyError, IndexError, TypeError, ValueError):
         raise UserError(f"malformed scene file {where}: scene {name} is not in the packaged format")
 
 
-def write_package(scenes: list[RawScene], path: str | Path, provenance: dict) -> None:
-    doc = {"format": PACKAGE_FORMAT, "provenance": provenance, "scenes": {s.name: scene_to_json(s) for s in scenes}}
+def write_package(scenes: list[RawScene], path: str | Path, provenance: dict, fmt: int = PACKAGE_FORMAT) -> None:
+    doc = {"format": fmt, "provenance": provenance, "scenes": {s.name: scene_to_json(s) for s in scenes}}
     text = json.dumps(doc, separators=(",", ":"), sort_keys=True).encode()
     buf = io.BytesIO()
     with gzip.GzipFile(fileobj=buf, mode="wb", mtime=0, compresslevel=9) as f:  # mtime=0: byte-reproducible
@@ -178,8 +224,17 @@ def read_package(path: str | Path | None = None) -> dict[str, RawScene]:
         doc = json.loads(gzip.decompress(path.read_bytes()))
     except (OSError, EOFError, ValueError, gzip.BadGzipFile) as e:
         raise UserError(f"missing or corrupted scene file {path}: {e}")
-    if not isinstance(doc, dict) or doc.get("format") != PACKAGE_FORMAT or not isinstance(doc.get("scenes"), dict):
-        raise UserError(f"malformed scene file {path}: not a zson_jax scene package of format {PACKAGE_FORMAT}")
+    if not isinstance(doc, dict) or doc.get("format") not in (PACKAGE_FORMAT, IMPORT_FORMAT) or \
+            not isinstance(doc.get("scenes"), dict):
+        raise UserError(f"malformed scene file {path}: not a zson_jax scene package (format {PACKAGE_FORMAT} "
+                        f"or {IMPORT_FORMAT})")
+    if doc["format"] == IMPORT_FORMAT:  # in room-type order, each room's scenes in the file's order
+        scenes = {name: scene_from_json(name, d, str(path)) for name, d in doc["scenes"].items()}
+        bad = [n for n, sc in scenes.items() if sc.room_type not in ROOM_TYPES or sc.split not in ("train", "test")]
+        if bad:
+            raise UserError(f"malformed scene file {path}: scene {bad[0]} lacks a room type of {', '.join(ROOM_TYPES)} "
+                            f"or a split (train or test)")
+        return {n: scenes[n] for r in ROOM_TYPES for n in scenes if scenes[n].room_type == r}
     missing = [s for s in ALL_SCENES if s not in doc["scenes"]]
     if missing:
         raise UserError(f"malformed scene file {path}: {len(missing)} scenes missing (first {missing[0]})")

@@ -42,17 +42,18 @@ class Experiment:
         self.cfg = cfg
         self.split = parse_split(cfg.split)
         self.spec = models.get(cfg.model)
-        self.bank, self.info = bank_info or load_bank()
+        self.bank, self.info = bank_info or load_bank(cfg.bank or None)
         # A sharded run builds observations with XLA: GSPMD cannot split the kernel's batch and would gather it.
         observe = "xla" if cfg.observe == "auto" and cfg.devices != 1 else cfg.observe
         self.env_cfg = E.EnvConfig(num_rows=len(self.split.rows), partial_reward=cfg.partial_reward, observe=observe)
         # params_cache: experiments built one after another (a sweep's programs) share the arrays of a split;
         # partial_reward_scale is traced (HParams), so the arrays' own copy of it is never read in training.
-        key = (self.split.name, tuple(self.split.unseen), cfg.glove, self.spec.tables, cfg.partial_reward_scale)
+        key = (self.split.name, tuple(self.split.unseen), cfg.glove, self.spec.tables, cfg.partial_reward_scale,
+               self.info.get("package"))
         cache = {} if params_cache is None else params_cache
         if key not in cache:
             cache[key] = E.make_params(self.bank, self.split, cfg.partial_reward_scale, cfg.glove or None,
-                                       tables=self.spec.tables)
+                                       tables=self.spec.tables, package=self.info.get("package"))
         self.env_params = cache[key]
         self.static = static_config(cfg, self.env_cfg)
         self.hp = hparams(cfg)
@@ -61,7 +62,7 @@ class Experiment:
 
     def episodes(self, per_room=None, seed=None, scenes=None):
         """The evaluation episode list on the scene set `scenes` (test or val; default the config's eval_scenes)."""
-        pool = EV.scene_pool(self.info["scenes"], scenes or self.cfg.eval_scenes)
+        pool = EV.scene_pool(self.bank, scenes or self.cfg.eval_scenes)
         return EV.make_episodes(self.bank, self.split, per_room or self.cfg.eval_episodes_per_room,
                                 self.cfg.eval_seed if seed is None else seed, pool)
 

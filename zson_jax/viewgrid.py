@@ -27,7 +27,7 @@ import numpy as np
 from zson_jax import geometry as geo
 from zson_jax.ithor import RawScene, package_path, read_package
 from zson_jax.scenes import SceneGeometry, cache_dir, cache_key, clean_positions, usable_objects
-from zson_jax.vocab import ALL_SCENES, VOCAB
+from zson_jax.vocab import VOCAB
 
 CELLS = 7  # the grid is CELLS x CELLS, as ResNet-18's last feature map of a 224-300 px frame
 WALL, FLOOR, OTHER, FIRST_CLASS = 0, 1, 2, 3
@@ -102,7 +102,7 @@ def _key(package: Path) -> str:
 
 
 def load_grids(package: str | Path | None = None, verbose: bool = True):
-    """(tokens (N, 49) uint8, depth (N, 49) float16) for every pose of the 120-scene bank, from the cache when
+    """(tokens (N, 49) uint8, depth (N, 49) float16) for every pose of a scene file's bank, from the cache when
     its key matches (the scene file, the compiler's and this module's source), else built and cached."""
     package = Path(package) if package else package_path()
     path = cache_dir() / f"viewgrid-{_key(package)}.npz"
@@ -115,9 +115,9 @@ def load_grids(package: str | Path | None = None, verbose: bool = True):
     raw = read_package(package)
     t0 = time.perf_counter()
     if verbose:
-        print(f"building the ZS-Baseline view grids of {len(ALL_SCENES)} scenes (once per machine) ...",
+        print(f"building the ZS-Baseline view grids of {len(raw)} scenes (once per scene file) ...",
               file=sys.stderr)
-    parts = [scene_grids(raw[s]) for s in ALL_SCENES]
+    parts = [scene_grids(raw[s]) for s in raw]  # the bank's scene order
     tokens = np.concatenate([p[0] for p in parts])
     depth = np.concatenate([p[1] for p in parts])
     if verbose:

@@ -203,7 +203,7 @@ def main(argv) -> int:
     target = int(np.asarray(ex.bank.target_id)[s, episodes["slot"][i]])
     offset = int(np.asarray(ex.bank.pose_offset)[s])
     n = int(length[i])
-    info = {"raw": read_package()[name], "rows": set(ex.split.rows), "target": TARGETS[target], "group": vcfg.group,
+    info = {"raw": read_package(ex.info["package"])[name], "rows": set(ex.split.rows), "target": TARGETS[target], "group": vcfg.group,
             "cos_t": cosine_matrix(cfg.glove or None)[:, target], "length": n,
             "steps": [decode(int(p), offset) for p in tr["pose"][:n, i]], "actions": tr["action"][:n, i].tolist(),
             "rewards": tr["reward"][:n, i].tolist(), "success": bool(success[i]), "L": int(L[k]),

@@ -72,7 +72,7 @@ TEST_SCENES = tuple(s for s in ALL_SCENES if int(s[9:]) % 100 > 20)
 # Validation (for choosing hyperparameters, never the test scenes): the last five training floorplans of each room
 # type, with the split's classes as targets; they stay in training (see docs/training.md, "Validation").
 VAL_SCENES = tuple(s for s in TRAIN_SCENES if int(s[9:]) % 100 > 15)
-SCENE_SETS = {"test": TEST_SCENES, "val": VAL_SCENES}
+SCENE_SETS = ("test", "val")  # evaluation.scene_pool: val is the last quarter of each room's training scenes
 
 
 def room_of_scene(scene: str) -> str:

@@ -42,7 +42,7 @@ class ModelSpec:
     flops: Callable[[ModelOptions], int]  # multiply-adds x 2 of one forward step for one environment
     observation: Callable = E.rows_observation  # (EnvConfig, EnvParams, pose, target) -> obs of one env
     partial_reward: Callable = E.semantic_reward  # (EnvParams, state, next_pose) -> (gain, value, state)
-    tables: Callable[..., dict] | None = None  # (bank, split, glove_path) -> EnvParams.extra
+    tables: Callable[..., dict] | None = None  # (bank, split, glove_path, package) -> EnvParams.extra
     initial_carry: Callable[[int], Any] = lstm_carry  # batch -> the recurrent state at an episode start
     trainable: bool = True
     dropout: bool = False  # draws a "dropout" key in training

@@ -79,7 +79,7 @@ def parent_tables(bank, split) -> tuple[np.ndarray, np.ndarray]:
     return bits, prob
 
 
-def tables(bank, split, glove_path=None) -> dict:
+def tables(bank, split, glove_path=None, package=None) -> dict:
     bits, prob = parent_tables(bank, split)
     rows = list(split.rows)
     return {"adj": normalize_adj(adjacency_101()[np.ix_(rows, rows)]),

@@ -30,9 +30,9 @@ DROPOUT = 0.25  # the released default dropout_rate
 DEPTH_SCALE = 5.0  # metres: depth enters as depth / 5, about 1 at the far wall of an iTHOR room
 
 
-def tables(bank, split, glove_path=None) -> dict:
+def tables(bank, split, glove_path=None, package=None) -> dict:
     """Per-pose view grids of the bank and the 22 targets' word vectors."""
-    tokens, depth = load_grids()
+    tokens, depth = load_grids(package)
     check_pose_order(tokens, bank.num_poses)
     return {"grid_token": tokens, "grid_depth": depth, "target_glove": class_matrix(TARGETS, glove_path)
             .astype(np.float32)}

@@ -29,7 +29,7 @@ from zson_jax.actions import NUM_ACTIONS
 from zson_jax.errors import UserError, closest
 from zson_jax.ithor import GRID, RawScene, package_path, read_package
 from zson_jax.vocab import (ALL_SCENES, MAX_TARGETS_PER_ROOM, ROOM_TYPES, TARGET_INDEX, TARGETS, TARGETS_BY_ROOM,
-                            TRAIN_SCENES, VOCAB, vocab_class)
+                            VOCAB, vocab_class)
 
 NUM_ROT, NUM_HOR = len(geo.ROTATIONS), len(geo.HORIZONS)
 POSES_PER_POSITION = NUM_ROT * NUM_HOR
@@ -311,9 +311,11 @@ def cache_dir() -> Path:
     return Path(base)
 
 
-def build_bank(raw: dict[str, RawScene], scenes=ALL_SCENES):
-    """Compile the scenes and pack them into one SceneBank (numpy) and a JSON-able info dict."""
+def build_bank(raw: dict[str, RawScene], scenes=None):
+    """Compile the scenes (default: all of `raw`, in its order) and pack them into one SceneBank (numpy) and a
+    JSON-able info dict."""
     t0 = time.perf_counter()
+    scenes = list(raw) if scenes is None else list(scenes)
     comp = [compile_scene(raw[s]) for s in scenes]
     K = max(int(c["seen"].sum(1).max()) for c in comp)
     offsets = np.cumsum([0] + [len(c["next_pose"]) for c in comp])
@@ -338,7 +340,7 @@ def build_bank(raw: dict[str, RawScene], scenes=ALL_SCENES):
         pose_offset=offsets[:-1].astype(np.int32),
         num_poses=np.diff(offsets).astype(np.int32),
         num_positions=np.array([len(c["positions"]) for c in comp], np.int32),
-        room=room, is_train=np.array([s in TRAIN_SCENES for s in scenes]),
+        room=room, is_train=np.array([raw[s].is_train for s in scenes]),
         target_ok=np.stack([c["present"] & c["reachable"] for c in comp]),
         target_id=target_id,
         positions=np.concatenate([c["positions"] for c in comp]).astype(np.float32),
@@ -354,7 +356,8 @@ _FIELDS = [f for f in SceneBank.__dataclass_fields__]
 
 
 def load_bank(package: str | Path | None = None, use_cache: bool = True, verbose: bool = False):
-    """The full 120-scene bank, from the on-disk cache when its key matches, else compiled and cached."""
+    """The bank of a scene package (default the packaged 120 iTHOR scenes), from the on-disk cache when its key
+    matches, else compiled and cached. info["package"] names the package."""
     package = Path(package) if package else package_path()
     if not package.is_file():
         raise UserError(f"missing scene file {package}")
@@ -365,19 +368,19 @@ def load_bank(package: str | Path | None = None, use_cache: bool = True, verbose
             with np.load(path, allow_pickle=False) as z:
                 bank = SceneBank(**{f: z[f] for f in _FIELDS})
                 info = json.loads(str(z["info"]))
-            return bank, info
+            return bank, dict(info, package=str(package))
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
             pass  # a damaged cache (a truncated file is no zip) is rebuilt below
     raw = read_package(package)
     if verbose:
-        print(f"compiling {len(ALL_SCENES)} scenes (cache key {key}) ...", file=sys.stderr)
+        print(f"compiling {len(raw)} scenes (cache key {key}) ...", file=sys.stderr)
     bank, info = build_bank(raw)
     if use_cache:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
         np.savez(tmp, info=json.dumps(info), **{f: getattr(bank, f) for f in _FIELDS})
         os.replace(tmp, path)  # atomic: a killed compile never leaves a half-written cache
-    return bank, info
+    return bank, dict(info, package=str(package))
 
 
 def scene_index(name: str) -> int:
@@ -399,6 +402,8 @@ def summary(bank: SceneBank, info: dict) -> dict:
     per_room = {}
     for r, room in enumerate(ROOM_TYPES):
         idx = [i for i in range(len(names)) if sb["room"][i] == r]
+        if not idx:  # an imported scene set may lack a room type
+            continue
         npos = sb["num_positions"][idx]
         vc = np.concatenate([det_count[sb["pose_offset"][i]:sb["pose_offset"][i] + sb["num_poses"][i]] for i in idx])
         per_room[room] = {"scenes": len(idx),
