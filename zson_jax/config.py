@@ -35,7 +35,11 @@ class TrainConfig:
     eval_scenes: str = "test"  # where a run evaluates: test (the 40 test scenes) or val (to choose hyperparameters)
     eval_episodes_per_room: int = 250
     eval_seed: int = 0  # fixes the evaluation episode list
-    devices: int = 1  # data parallelism: shard the environments over this many devices (0: all)
+    devices: int = 1  # data parallelism: shard the environments over this many devices of each process (0: all)
+    coordinator: str = ""  # HOST:PORT of process 0, for a run over several processes (zson_jax/distributed.py)
+    num_processes: int = 1  # processes of the run, each on its share of the environments
+    process_id: int = 0  # this process's index, 0..num_processes-1
+    peer_timeout: int = 600  # seconds without progress after which a process of a group stops with an error
     glove: str = ""  # a GloVe text file; empty: the packaged 106 vectors
     bank: str = ""  # a scene file of `python -m zson_jax.scenes import`; empty: the packaged 120 iTHOR scenes
     out_dir: str = "runs/default"
@@ -51,7 +55,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 # Keys added after runs were recorded, with the value those runs used (their config.json lacks the key).
-LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": ""}
+LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "", "num_processes": 1}
 
 
 def from_saved(saved: dict) -> dict:
@@ -62,7 +66,8 @@ def from_saved(saved: dict) -> dict:
 # Keys whose change does not alter what a run computes up to its end (resuming with them changed is allowed):
 # total_episodes only says where to stop, so a finished run can be extended with resume=true.
 # observe only picks how the same observations are computed.
-RUN_INDEPENDENT = {"out_dir", "resume", "eval_every", "eval_scenes", "checkpoint_every", "total_episodes", "observe"}
+RUN_INDEPENDENT = {"out_dir", "resume", "eval_every", "eval_scenes", "checkpoint_every", "total_episodes", "observe",
+                   "coordinator", "process_id", "peer_timeout"}
 
 
 def key_values(cls, argv: list[str]) -> list[tuple[str, str]]:
@@ -124,12 +129,17 @@ def validate(cfg):
     if hasattr(cfg, "devices"):
         import jax
 
-        n = cfg.devices or len(jax.devices())
-        if cfg.devices < 0 or n > len(jax.devices()):
-            raise UserError(f"devices={cfg.devices}: this machine has {len(jax.devices())} device(s)")
-        if cfg.num_envs % n:
-            raise UserError(f"num_envs={cfg.num_envs} does not split evenly over {n} devices")
-    for k in ("entropy_coef", "value_coef", "partial_reward_scale", "max_grad_norm", "eval_every"):
+        local = len(jax.local_devices())
+        n = cfg.devices or local
+        if cfg.devices < 0 or n > local:
+            raise UserError(f"devices={cfg.devices}: this machine has {local} device(s)")
+        total = n * getattr(cfg, "num_processes", 1)
+        if cfg.num_envs % total:
+            raise UserError(f"num_envs={cfg.num_envs} does not split evenly over {total} devices")
+        if getattr(cfg, "num_processes", 1) != jax.process_count():
+            raise UserError(f"num_processes={cfg.num_processes}, but this process belongs to a group of "
+                            f"{jax.process_count()} (pass coordinator=HOST:PORT num_processes=N process_id=I)")
+    for k in ("entropy_coef", "value_coef", "partial_reward_scale", "max_grad_norm", "eval_every", "peer_timeout"):
         if hasattr(cfg, k) and getattr(cfg, k) < 0:
             raise UserError(f"{k}={getattr(cfg, k)}: must not be negative")
     for k in ("eval_scenes", "scenes"):

@@ -1,6 +1,7 @@
 """One exception type for user mistakes: the command lines print its message on one line and exit 2."""
 
 EARLY_INTERRUPT = "interrupted before the first update (nothing to checkpoint); rerun with resume=true"
+HARD_EXIT = False  # set by distributed.initialize: a process of a group exits without the runtime's shutdown
 
 
 class UserError(Exception):
@@ -18,6 +19,12 @@ def cli(main):
             return main(sys.argv[1:] if argv is None else argv)
         except UserError as e:
             print(f"error: {e}", file=sys.stderr)
+            if HARD_EXIT:
+                import os
+
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(2)
             return 2
 
     return wrapped

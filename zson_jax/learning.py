@@ -250,5 +250,9 @@ def shard_runner(runner: Runner, mesh) -> Runner:
 
 
 def data_mesh(num_devices: int | None = None):
-    devices = jax.devices()[:num_devices] if num_devices else jax.devices()
+    """A `data` mesh over the first `num_devices` devices of every process (None: all of them)."""
+    by_process: dict[int, list] = {}
+    for d in jax.devices():
+        by_process.setdefault(d.process_index, []).append(d)
+    devices = [d for p in sorted(by_process) for d in by_process[p][:num_devices or None]]
     return jax.sharding.Mesh(devices, ("data",))

@@ -22,11 +22,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from zson_jax import distributed as D
 from zson_jax import evaluation as EV
 from zson_jax import learning as Lr
 from zson_jax.config import TrainConfig
 from zson_jax.errors import UserError
-from zson_jax.run import Checkpoints, Experiment, atomic_write, hparams
+from zson_jax.run import Checkpoints, Experiment, atomic_write, hparams, sharded
 
 HOST_KEYS = ("updates", "episodes", "env_steps")
 
@@ -83,7 +84,7 @@ def compile_program(cfgs: list[TrainConfig], vmapped: bool, ex: Experiment | Non
         keys, hp = jax.random.PRNGKey(cfgs[0].seed), ex.hp
         init, chunk = jax.jit(ex.init), jax.jit(ex.chunk)
     shapes = jax.eval_shape(init, keys, hp, ex.env_params)
-    if ex.cfg.devices != 1:  # compiled for the sharded layout the run will use
+    if sharded(ex.cfg):  # compiled for the sharded layout the run will use
         shardings = Lr.runner_shardings(shapes, Lr.data_mesh(ex.cfg.devices or None))
         shapes = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, shardings)
     t0 = time.perf_counter()
@@ -152,15 +153,18 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
     "members" (their Member: counters, `failed`), and unless interrupted "results" (eval dict per member, None
     for a failed one) and "random" (uniform actions on the same episodes)}."""
     ex, vmapped = prog.ex, prog.vmapped
+    main = D.is_main()  # of several processes, process 0 alone writes files and evaluates (distributed.py)
+    watchdog = D.Watchdog(ex.cfg.peer_timeout) if D.process_count() > 1 else None
     members = [Member(c, o) for c, o in zip(prog.cfgs, outs)]
     runner = prog.init(prog.keys, prog.hp, ex.env_params)
-    if ex.cfg.devices != 1:  # data parallelism over a `data` mesh axis (see learning.shard_runner)
-        runner = Lr.shard_runner(runner, Lr.data_mesh(ex.cfg.devices or None))
+    if sharded(ex.cfg):  # data parallelism over a `data` mesh axis (see learning.shard_runner)
+        runner = Lr.shard_runner(D.host(runner), Lr.data_mesh(ex.cfg.devices or None))
     runner = _resume(members, runner, vmapped, ex)
     episodes = ex.episodes()
     tag = EV.scenes_tag(ex.cfg.eval_scenes)  # eval_scenes is shared by a program's members (not swept)
     for mb in members:
-        EV.save_episodes(mb.out / f"episodes{tag}.json", episodes)
+        if main:
+            EV.save_episodes(mb.out / f"episodes{tag}.json", episodes)
 
     def progress():
         return sum(min(mb.host["episodes"], mb.cfg.total_episodes) for mb in members)
@@ -185,15 +189,23 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
         interrupted = True
 
     old_handler = signal.signal(signal.SIGINT, on_sigint)
-    files = [(open(mb.metrics_path, "a"), open(mb.out / "timing.jsonl", "a")) for mb in members]
+    files = [(open(mb.metrics_path, "a"), open(mb.out / "timing.jsonl", "a")) if main else (None, None)
+             for mb in members]
     try:
         while any(mb.active for mb in members) and not interrupted:
             active = np.array([mb.active for mb in members])
             t = time.perf_counter()
             new_runner, m = prog.chunk(runner, prog.hp, ex.env_params)
-            m = jax.device_get(m)
+            try:
+                m = D.host(m)
+            except jax.errors.JaxRuntimeError as e:  # of several processes: a peer went away mid-collective
+                if watchdog is None:
+                    raise
+                raise D.peer_failed(e)
             dt = time.perf_counter() - t
-            ok = _finite(m, new_runner.params, vmapped)
+            if watchdog:
+                watchdog.beat()
+            ok = _finite(m, D.host(new_runner.params) if watchdog else new_runner.params, vmapped)
             for i, mb in enumerate(members):
                 if not active[i]:
                     continue
@@ -222,16 +234,18 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
                 rec = chunk_record(mi, mb.host)
                 state = _take(runner, i) if vmapped else runner
                 if mb.host["episodes"] >= mb.next_eval:
-                    res = ex.evaluate(state.params, episodes, seed=mb.cfg.eval_seed)
-                    rec["eval" + ("" if not tag else "_" + ex.cfg.eval_scenes)] = {
-                        g: res[g]["L>=1"] if res[g] else None for g in EV.GROUPS}
+                    if main:
+                        res = ex.evaluate(D.host(state.params), episodes, seed=mb.cfg.eval_seed)
+                        rec["eval" + ("" if not tag else "_" + ex.cfg.eval_scenes)] = {
+                            g: res[g]["L>=1"] if res[g] else None for g in EV.GROUPS}
                     mb.next_eval += mb.cfg.eval_every
                 mf, tf = files[i]
-                mf.write(json.dumps(rec) + "\n")
-                mf.flush()
-                tf.write(json.dumps({"update": mb.host["updates"], "seconds": round(dt, 4),
-                                     "env_sps": round(float(mi["steps"]) / dt, 1)}) + "\n")
-                tf.flush()
+                if main:
+                    mf.write(json.dumps(rec) + "\n")
+                    mf.flush()
+                    tf.write(json.dumps({"update": mb.host["updates"], "seconds": round(dt, 4),
+                                         "env_sps": round(float(mi["steps"]) / dt, 1)}) + "\n")
+                    tf.flush()
                 # A member that has just finished checkpoints now, so that a resume knows it is done.
                 if mb.host["updates"] - mb.last_ckpt >= mb.cfg.checkpoint_every or not mb.active:
                     mb.ckpt.save(mb.host["updates"], state, mb.host)
@@ -251,15 +265,22 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
     finally:
         signal.signal(signal.SIGINT, old_handler)
         for mf, tf in files:
-            mf.close()
-            tf.close()
+            if mf is not None:
+                mf.close()
+                tf.close()
     if interrupted:
+        if watchdog:
+            watchdog.stop()
         return {"interrupted": True, "members": members}
     from zson_jax.errors import exit_on_sigint
 
     exit_on_sigint("interrupted during the final evaluation: the checkpoints are saved; rerun with resume=true "
                    "to evaluate")
     where = "the 40 test scenes" if not tag else f"the {ex.cfg.eval_scenes} scenes"
+    if not main:  # process 0 evaluates; the others wait for it, then end
+        D.barrier("evaluated")
+        watchdog.stop()
+        return {"interrupted": False, "members": members, "results": [None] * len(members), "random": None}
     print(f"compile {prog.compile_s:.1f} s; evaluating on {where} ...", file=sys.stderr)
     rnd = ex.evaluate({}, episodes, seed=ex.cfg.eval_seed, model="random")  # the same for every member
     results = []
@@ -267,10 +288,14 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
         if mb.failed:
             results.append(None)
             continue
-        res = ex.evaluate((_take(runner, i) if vmapped else runner).params, episodes, seed=mb.cfg.eval_seed)
+        params = D.host((_take(runner, i) if vmapped else runner).params)
+        res = ex.evaluate(params, episodes, seed=mb.cfg.eval_seed)
         atomic_write(mb.out / f"eval{tag}.json", json.dumps(res, indent=1))
         atomic_write(mb.out / f"eval_random{tag}.json", json.dumps(rnd, indent=1))
         results.append(res)
+    if watchdog:
+        D.barrier("evaluated")
+        watchdog.stop()
     return {"interrupted": False, "members": members, "results": results, "random": rnd}
 
 
@@ -289,17 +314,19 @@ def _resume(members: list[Member], runner, vmapped: bool, ex: Experiment):
         states.append(state)
         steps.append(step)
     for i, mb in enumerate(members):
-        if steps[i] is not None:
+        if steps[i] is not None and D.is_main():
             mb.truncate_metrics()
             where = f" in {mb.out}" if len(members) > 1 else ""
             print(f"resumed from checkpoint {steps[i]} ({mb.host['episodes']} episodes){where}", file=sys.stderr)
-        elif mb.metrics_path.exists():
+        elif mb.metrics_path.exists() and D.is_main():
             mb.metrics_path.unlink()
     if all(s is None for s in steps):
         return runner
     runner = _stack(states) if vmapped else states[0]
-    if ex.cfg.devices != 1:
+    if sharded(ex.cfg):
         runner = Lr.shard_runner(runner, Lr.data_mesh(ex.cfg.devices or None))
     return runner
+
+
 def peak_rss_gib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20

@@ -30,6 +30,11 @@ def static_config(cfg: TrainConfig, env_cfg: E.EnvConfig) -> Lr.StaticConfig:
                            updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype)
 
 
+def sharded(cfg: TrainConfig) -> bool:
+    """Whether the run shards its environments over a mesh (several devices, or several processes)."""
+    return cfg.devices != 1 or cfg.num_processes > 1
+
+
 def hparams(cfg: TrainConfig) -> Lr.HParams:
     return Lr.HParams.make(cfg.lr, cfg.entropy_coef, cfg.value_coef, cfg.gamma, cfg.gae_tau, cfg.partial_reward_scale)
 
@@ -44,7 +49,7 @@ class Experiment:
         self.spec = models.get(cfg.model)
         self.bank, self.info = bank_info or load_bank(cfg.bank or None)
         # A sharded run builds observations with XLA: GSPMD cannot split the kernel's batch and would gather it.
-        observe = "xla" if cfg.observe == "auto" and cfg.devices != 1 else cfg.observe
+        observe = "xla" if cfg.observe == "auto" and sharded(cfg) else cfg.observe
         self.env_cfg = E.EnvConfig(num_rows=len(self.split.rows), partial_reward=cfg.partial_reward, observe=observe)
         # params_cache: experiments built one after another (a sweep's programs) share the arrays of a split;
         # partial_reward_scale is traced (HParams), so the arrays' own copy of it is never read in training.
@@ -117,7 +122,12 @@ class Checkpoints:
         step = self.latest() if step is None else step
         target = {"runner": serialization.to_state_dict(template_runner),
                   "host": {k: np.asarray(v) for k, v in host_template.items()}}
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), target)
+        def spec(x):  # a sharded template restores sharded (each process reads its shards)
+            if isinstance(x, jax.Array):
+                return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
+            return jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype)
+
+        abstract = jax.tree.map(spec, target)
         try:
             tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(abstract))
         except Exception as e:  # orbax raises several types for mismatched or damaged trees

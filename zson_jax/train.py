@@ -17,8 +17,9 @@ from zson_jax.errors import EARLY_INTERRUPT, UserError, cli, exit_on_sigint
 if __name__ == "__main__":  # `python -m zson_jax.train`: a Ctrl-C during the imports below exits cleanly too
     exit_on_sigint(EARLY_INTERRUPT)
 
+from zson_jax import distributed as D  # noqa: E402
 from zson_jax import evaluation as EV  # noqa: E402
-from zson_jax.config import TrainConfig, parse_overrides  # noqa: E402
+from zson_jax.config import TrainConfig, parse_overrides, to_dict  # noqa: E402
 from zson_jax.loop import check_memory, compile_program, train  # noqa: E402
 from zson_jax.run import check_out_dir, check_writable, prepare_out_dir  # noqa: E402
 
@@ -30,10 +31,15 @@ def run(cfg: TrainConfig) -> dict:
         raise UserError(f"model={cfg.model} has no parameters to train; evaluate it with "
                         f"`python -m zson_jax.evaluate model={cfg.model} split={cfg.split}`")
     resumed = check_out_dir(cfg)  # a guarded or unwritable out_dir fails before the compile
-    check_writable(Path(cfg.out_dir))
+    if D.is_main():
+        check_writable(Path(cfg.out_dir))
     prog = compile_program([cfg], vmapped=False)
     check_memory(prog.memory_bytes, f"num_envs={cfg.num_envs} rollout_steps={cfg.rollout_steps} model={cfg.model}")
-    out = prepare_out_dir(cfg, resumed)
+    if D.process_count() > 1:  # process 0 writes the run directory; the others join once it exists
+        out = prepare_out_dir(cfg, resumed) if D.is_main() else Path(cfg.out_dir)
+        D.barrier("out_dir")
+    else:
+        out = prepare_out_dir(cfg, resumed)
     res = train(prog, [out])
     mb = res["members"][0]
     if res["interrupted"]:
@@ -41,6 +47,8 @@ def run(cfg: TrainConfig) -> dict:
               file=sys.stderr)
         return {"interrupted": True}
     spec = prog.ex.spec
+    if not D.is_main():
+        return {}
     print(EV.table({f"{spec.label} (this run, {mb.host['episodes']} episodes)": res["results"][0],
                     "Random (same evaluator)": res["random"]}, prog.ex.split.name, paper=("Random", spec.label)))
     return res["results"][0]
@@ -48,9 +56,16 @@ def run(cfg: TrainConfig) -> dict:
 
 @cli
 def main(argv) -> int:
+    supervised = D.supervise("zson_jax.train", argv)  # a process of a group: run it in a watched child
+    if supervised is not None:
+        return supervised
     exit_on_sigint(EARLY_INTERRUPT)  # set-up and compilation; the training loop installs its own handler
     try:
-        res = run(parse_overrides(TrainConfig, argv))
+        multi = D.initialize(argv)  # before anything starts JAX's backends
+        cfg = parse_overrides(TrainConfig, argv)
+        if multi:
+            D.check_same(to_dict(cfg))
+        res = run(cfg)
         return 130 if res.get("interrupted") else 0
     except KeyboardInterrupt:  # only if a library restored the default handler during set-up
         print(EARLY_INTERRUPT, file=sys.stderr)
