@@ -13,9 +13,10 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e ".[test]"
 	touch $@
 
-# Two workers: the suite is mostly single-threaded compiles and subprocesses (4.0 min against 5.1 on 2 cores).
+# Two workers: the suite is mostly single-threaded compiles and subprocesses; loadgroup keeps a module's tests
+# that share a fixture (xdist_group marks) on one worker, so the fixture is built once.
 test: setup
-	$(PY) -m pytest -n 2
+	$(PY) -m pytest -n 2 --dist loadgroup
 
 # A short real training run (a few minutes on 2 CPU cores) that ends with the evaluation table.
 train: setup

@@ -73,17 +73,20 @@ def test_bad_input_from_the_real_command_line():
     assert_user_error(run("zson_jax.train", "num_env=4"), "unknown key 'num_env' (did you mean: num_envs")
 
 
-def test_missing_word_vectors_and_scene_file(tmp_path):
+def test_missing_word_vectors_and_scene_file(tmp_path, monkeypatch):
     glove = tmp_path / "g.txt"
     glove.write_text("apple 1 2 3\n")
-    assert_user_error(run("zson_jax.train", *TINY, f"glove={glove}", f"out_dir={tmp_path / 'a'}"),
+    assert_user_error(call("zson_jax.train", *TINY, f"glove={glove}", f"out_dir={tmp_path / 'a'}"),
                       "lacks class 'AlarmClock'")
     bad = tmp_path / "scenes.json.gz"
     bad.write_bytes(b"garbage")
-    assert_user_error(run("zson_jax.train", *TINY, f"out_dir={tmp_path / 'b'}", env={"ZSON_SCENE_FILE": str(bad)}),
+    monkeypatch.setenv("ZSON_SCENE_FILE", str(bad))  # read when the bank is loaded, as a fresh process would
+    assert_user_error(call("zson_jax.train", *TINY, f"out_dir={tmp_path / 'b'}"), "corrupted scene file")
+    assert_user_error(call("zson_jax.train", *TINY, f"out_dir={tmp_path / 'c'}", f"bank={bad}"),
                       "corrupted scene file")
-    assert_user_error(run("zson_jax.train", *TINY, f"out_dir={tmp_path / 'c'}",
-                          env={"ZSON_SCENE_FILE": str(tmp_path / "none.gz")}), "missing scene file")
+    monkeypatch.setenv("ZSON_SCENE_FILE", str(tmp_path / "none.gz"))
+    assert_user_error(call("zson_jax.train", *TINY, f"out_dir={tmp_path / 'd'}"), "missing scene file")
+    assert not any((tmp_path / x).exists() for x in "abcd")
 
 
 def test_evaluate_bad_input(tmp_path):

@@ -3,14 +3,46 @@ single-process run on two forced host devices bit for bit, resumes across the sa
 process that dies, a coordinator that does not answer or mismatched settings end every other process with
 one error line."""
 
+import json
 import os
 import signal
 import socket
 import subprocess
 import sys
+import textwrap
 import time
 
 from test_cli import TINY, read_run
+
+CLI_SCRIPT = textwrap.dedent("""
+    import contextlib, io, json, signal, sys
+    from pathlib import Path
+    import jax
+    assert len(jax.devices()) == 2, jax.devices()
+    from zson_jax import train
+    TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=10",
+            "eval_episodes_per_room=2"]
+    out = Path(sys.argv[1])
+    def call(*args):
+        o, e = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(o), contextlib.redirect_stderr(e):
+            code = train.main(list(args))
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        return code, e.getvalue()
+    def read(d):
+        return (d / "metrics.jsonl").read_text(), (d / "eval.json").read_text()
+    res = {}
+    res["straight"] = call(*TINY, "devices=2", "total_episodes=200", f"out_dir={out / 'a'}")[0]
+    res["first"] = call(*TINY, "devices=2", "total_episodes=100", f"out_dir={out / 'b'}")[0]
+    code, err = call(*TINY, "devices=2", "total_episodes=200", f"out_dir={out / 'b'}", "resume=true")
+    res["resumed"] = code, "resumed from checkpoint" in err
+    res["resumed_equal"] = read(out / "a") == read(out / "b")
+    res["one_device"] = call(*TINY, "total_episodes=200", f"out_dir={out / 'c'}")[0]
+    res["differs_from_one_device"] = read(out / "a")[0] != read(out / "c")[0]
+    res["devices=3"] = call(*TINY, "devices=3", f"out_dir={out / 'd'}")
+    res["num_envs=5"] = call(*TINY, "devices=2", "num_envs=5", f"out_dir={out / 'e'}")
+    print("RESULT " + json.dumps(res))
+""")
 
 
 def free_port() -> int:
@@ -38,6 +70,21 @@ def one_error_line(err: str) -> str:
 
 
 def test_two_processes_equal_two_devices_and_resume(tmp_path):
+    """Two processes, stopped at 100 episodes and resumed to 200 (restored into the sharded layout), equal one
+    process on two forced host devices run straight to 200, bit for bit; that run is its own program (not the
+    one-device one), and impossible device counts are one error line each."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    r = subprocess.run([sys.executable, "-c", CLI_SCRIPT, str(tmp_path)], capture_output=True, text=True, env=env,
+                       timeout=500)
+    assert r.returncode == 0 and "RESULT " in r.stdout, r.stderr[-3000:]
+    res = json.loads(r.stdout.split("RESULT ", 1)[1])
+    assert res["straight"] == 0 and res["one_device"] == 0 and res["differs_from_one_device"]
+    assert res["first"] == 0 and res["resumed"] == [0, True] and res["resumed_equal"]  # restored, re-sharded
+    code, err = res["devices=3"]
+    assert code == 2 and err.strip() == "error: devices=3: this machine has 2 device(s)", err
+    code, err = res["num_envs=5"]
+    assert code == 2 and err.strip() == "error: num_envs=5 does not split evenly over 2 devices", err
+    assert not (tmp_path / "d").exists() and not (tmp_path / "e").exists()
     args = [*TINY, "peer_timeout=120"]
     d = tmp_path / "two"
     out = finish(launch([*args, "total_episodes=100", f"out_dir={d}"], free_port()))
@@ -46,12 +93,8 @@ def test_two_processes_equal_two_devices_and_resume(tmp_path):
     assert all(rc == 0 for rc, _, _ in out), [e[-2000:] for _, _, e in out]
     assert "resumed from checkpoint" in out[0][2]
     assert "| SSNet (this run" in out[0][1] and out[1][1] == ""  # process 0 alone reports
-    ref = tmp_path / "ref"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    r = subprocess.run([sys.executable, "-m", "zson_jax.train", *TINY, "devices=2", "total_episodes=200",
-                        f"out_dir={ref}"], capture_output=True, text=True, env=env, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
     # Two gloo-connected processes reduce the same two per-device gradients as one process with two devices.
+    ref = tmp_path / "a"
     assert read_run(d) == read_run(ref)
     assert sorted(p.name for p in d.iterdir()) == sorted(p.name for p in ref.iterdir())
 

@@ -10,6 +10,10 @@ from PIL import Image
 from test_cli import TINY, assert_user_error, call
 
 
+# The tests of the tiny run share one worker under pytest-xdist (`--dist loadgroup`), so it is trained once.
+tools = pytest.mark.xdist_group("tools")
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     """A 200-episode run with evaluations during training, and a two-seed sweep of 60 episodes."""
@@ -29,6 +33,7 @@ def png_size(path):
         return im.size
 
 
+@tools
 def test_plot_runs_and_sweeps(tiny_run, tmp_path):
     run, sweep = tiny_run
     r = call("zson_jax.plot", f"run_dir={run}")
@@ -49,6 +54,7 @@ def test_plot_runs_and_sweeps(tiny_run, tmp_path):
     assert len(evals[("eval", "seen", "SR")][0]) == 2  # at 100 and 200 episodes
 
 
+@tools
 def test_plot_bad_input(tiny_run, tmp_path):
     run, _ = tiny_run
     assert_user_error(call("zson_jax.plot"), "pass run_dir=DIR")
@@ -71,6 +77,7 @@ def test_trailing_mean():
     assert json.dumps(list(trailing_mean([1.0], 5))) == "[1.0]"
 
 
+@tools
 def test_visualize_writes_one_frame_per_step(tiny_run, tmp_path):
     run, _ = tiny_run
     from zson_jax import evaluation as EV
@@ -104,6 +111,7 @@ def test_visualize_writes_one_frame_per_step(tiny_run, tmp_path):
         assert (tmp_path / f"{choice}.gif").exists() and (tmp_path / f"{choice}.png").exists()
 
 
+@tools
 def test_visualize_bad_input(tiny_run, tmp_path):
     run, _ = tiny_run
     assert_user_error(call("zson_jax.visualize", f"run_dir={run}", "episode=100000"), "the group has episodes 0..")

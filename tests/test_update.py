@@ -15,6 +15,9 @@ N, T = 16, 4
 GAMMA, TAU, VC, EC = 0.99, 0.95, 0.5, 0.01
 
 
+pytestmark = pytest.mark.xdist_group("update")  # one worker builds the module's fixture (--dist loadgroup)
+
+
 @pytest.fixture(scope="module")
 def setup(bank):
     b, _ = bank

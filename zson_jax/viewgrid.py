@@ -20,6 +20,7 @@ import hashlib
 import os
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -106,12 +107,29 @@ def load_grids(package: str | Path | None = None, verbose: bool = True):
     its key matches (the scene file, the compiler's and this module's source), else built and cached."""
     package = Path(package) if package else package_path()
     path = cache_dir() / f"viewgrid-{_key(package)}.npz"
-    if path.exists():
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                return z["tokens"], z["depth"]
-        except (OSError, KeyError, ValueError):
-            pass  # a damaged cache is rebuilt below
+    cached = _read(path)
+    if cached is not None:
+        return cached
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "w") as lock:
+        import fcntl
+
+        fcntl.flock(lock, fcntl.LOCK_EX)  # processes starting together build once; the others wait and read
+        cached = _read(path)
+        return cached if cached is not None else _build(package, path, verbose)
+
+
+def _read(path: Path):
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return z["tokens"], z["depth"]
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        return None  # a damaged cache is rebuilt
+
+
+def _build(package: Path, path: Path, verbose: bool):
     raw = read_package(package)
     t0 = time.perf_counter()
     if verbose:
@@ -122,7 +140,6 @@ def load_grids(package: str | Path | None = None, verbose: bool = True):
     depth = np.concatenate([p[1] for p in parts])
     if verbose:
         print(f"view grids built in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
     np.savez(tmp, tokens=tokens, depth=depth)
     os.replace(tmp, path)  # atomic: a killed build never leaves a half-written cache

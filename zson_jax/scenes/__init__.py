@@ -363,20 +363,38 @@ def load_bank(package: str | Path | None = None, use_cache: bool = True, verbose
         raise UserError(f"missing scene file {package}")
     key = cache_key(package)
     path = cache_dir() / f"bank-{key}.npz"
-    if use_cache and path.exists():
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                bank = SceneBank(**{f: z[f] for f in _FIELDS})
-                info = json.loads(str(z["info"]))
-            return bank, dict(info, package=str(package))
-        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
-            pass  # a damaged cache (a truncated file is no zip) is rebuilt below
+    if use_cache:
+        cached = _read_cache(path)
+        if cached is not None:
+            return cached[0], dict(cached[1], package=str(package))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path.with_name(path.name + ".lock"), "w") as lock:
+            import fcntl
+
+            fcntl.flock(lock, fcntl.LOCK_EX)  # processes starting together compile once; the others wait and read
+            cached = _read_cache(path)
+            if cached is not None:
+                return cached[0], dict(cached[1], package=str(package))
+            return _compile_and_cache(package, key, path, verbose)
+    return _compile_and_cache(package, key, None, verbose)
+
+
+def _read_cache(path: Path):
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return SceneBank(**{f: z[f] for f in _FIELDS}), json.loads(str(z["info"]))
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        return None  # a damaged cache (a truncated file is no zip) is rebuilt
+
+
+def _compile_and_cache(package: Path, key: str, path: Path | None, verbose: bool):
     raw = read_package(package)
     if verbose:
         print(f"compiling {len(raw)} scenes (cache key {key}) ...", file=sys.stderr)
     bank, info = build_bank(raw)
-    if use_cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
+    if path is not None:
         tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
         np.savez(tmp, info=json.dumps(info), **{f: getattr(bank, f) for f in _FIELDS})
         os.replace(tmp, path)  # atomic: a killed compile never leaves a half-written cache
