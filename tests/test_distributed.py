@@ -116,15 +116,15 @@ def test_a_killed_process_ends_the_other_with_an_error(tmp_path):
 
 
 def test_unreachable_coordinator_and_mismatched_settings(tmp_path):
-    port = free_port()
-    [(rc, _, err)] = finish(launch([*TINY, f"out_dir={tmp_path / 'a'}"], port, ids=[1],
-                                   env={"ZSON_INIT_TIMEOUT": "5"}), timeout=120)
-    assert rc == 2 and f"process 1: could not join the 2 processes at 127.0.0.1:{port} within 5 s" in \
-        one_error_line(err)
-    # process 0 alone: it hosts the coordinator, and its peer never comes
-    [(rc, _, err)] = finish(launch([*TINY, f"out_dir={tmp_path / 'a'}"], free_port(), ids=[0],
-                                   env={"ZSON_INIT_TIMEOUT": "5"}), timeout=120)
-    assert rc == 2 and "process 0: could not join the 2 processes" in one_error_line(err)
+    # Process 1 without a coordinator, and process 0 alone (it hosts the coordinator; its peer never comes),
+    # side by side; then two processes given different settings.
+    p1, p0 = free_port(), free_port()
+    procs = launch([*TINY, f"out_dir={tmp_path / 'a'}"], p1, ids=[1], env={"ZSON_INIT_TIMEOUT": "5"}) + \
+        launch([*TINY, f"out_dir={tmp_path / 'a'}"], p0, ids=[0], env={"ZSON_INIT_TIMEOUT": "5"})
+    (rc1, _, err1), (rc0, _, err0) = finish(procs, timeout=120)
+    assert rc1 == 2 and f"process 1: could not join the 2 processes at 127.0.0.1:{p1} within 5 s" in \
+        one_error_line(err1)
+    assert rc0 == 2 and "process 0: could not join the 2 processes" in one_error_line(err0)
     assert not (tmp_path / "a").exists()
     port = free_port()
     procs = [launch([*TINY, f"lr={lr}", f"out_dir={tmp_path / 'b'}"], port, ids=[i])[0]
