@@ -238,6 +238,8 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
                         res = ex.evaluate(D.host(state.params), episodes, seed=mb.cfg.eval_seed)
                         rec["eval" + ("" if not tag else "_" + ex.cfg.eval_scenes)] = {
                             g: res[g]["L>=1"] if res[g] else None for g in EV.GROUPS}
+                        if watchdog:
+                            watchdog.beat()  # the evaluation was progress too
                     mb.next_eval += mb.cfg.eval_every
                 mf, tf = files[i]
                 if main:
