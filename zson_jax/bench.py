@@ -7,7 +7,9 @@ gradient, optimizer).
 flops_per_step: counted from the layer sizes (the spec's `flops`), 3 + 2 / rollout_steps forwards per step.
 mfu: against the float32 matrix product measured in the same run (the issue's definition); mfu_bf16 against
 the bfloat16 one (float32 accumulation), the roof of the AMX units that matmul_dtype=bfloat16 uses.
-Compilation and a warm-up call are timed apart from the rates.
+eval_episodes_per_s: the evaluator (sampled actions, up to 100 / 200 steps) on the test episode list of
+`eval_episodes_per_room` per room type and group. Compilation and a warm-up call are timed apart from the
+rates.
 """
 
 from __future__ import annotations
@@ -16,18 +18,20 @@ import dataclasses
 import json
 import resource
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
 
 from zson_jax import env as E
+from zson_jax import evaluation as EV
 from zson_jax import learning as Lr
 from zson_jax import models
 from zson_jax.actions import NUM_ACTIONS
 from zson_jax.config import TrainConfig, parse_overrides
 from zson_jax.errors import UserError, cli
 from zson_jax.run import Experiment
-from zson_jax.timing import matmul_gflops, timed
+from zson_jax.timing import best_time, matmul_gflops, timed
 
 
 @dataclasses.dataclass
@@ -42,6 +46,7 @@ class BenchConfig:
     matmul_size: int = 2048
     matmul_dtype: str = TrainConfig.matmul_dtype  # as training uses by default
     observe: str = TrainConfig.observe
+    eval_episodes_per_room: int = 250  # the test list whose evaluation is timed (2,000 episodes for 14_8)
 
 
 def make_env_loop(ecfg: E.EnvConfig, num_envs: int, num_steps: int):
@@ -91,6 +96,14 @@ def main(argv) -> int:
     # step the rollout's forward and its backward (2x), and per rollout two forwards more for every env
     # (V of the last state, V of the state a truncated episode ended in).
     flops_per_step = (3 + 2 / cfg.rollout_steps) * ex.spec.flops(ex.static.model_options)
+    # The evaluator as training and `evaluate` use it (compiled once per model and shape), on the test list.
+    episodes = {k: jnp.asarray(v) for k, v in ex.episodes(cfg.eval_episodes_per_room, 0).items()}
+    evaluator = EV.make_evaluator(cfg.model, ex.static.model_options, dataclasses.replace(ex.env_cfg,
+                                                                                        partial_reward=True))
+    t0 = time.perf_counter()
+    eval_compiled = evaluator.lower(runner.params, ep, episodes, jax.random.key(0)).compile()
+    eval_compile = time.perf_counter() - t0
+    eval_dt = best_time(eval_compiled, runner.params, ep, episodes, jax.random.key(0), repeats=cfg.repeats)
     gf = matmul_gflops(cfg.matmul_size, cfg.repeats)
     gf16 = matmul_gflops(cfg.matmul_size, cfg.repeats, jnp.bfloat16)
     train_sps = steps / train_dt
@@ -99,6 +112,9 @@ def main(argv) -> int:
            "env_sps": round(N * cfg.env_steps_per_call / env_dt), "train_sps": round(train_sps),
            "compile_s": round(env_compile + train_compile, 2), "env_compile_s": round(env_compile, 2),
            "train_compile_s": round(train_compile, 2),
+           "eval_episodes": int(episodes["scene"].shape[0]),
+           "eval_episodes_per_s": round(int(episodes["scene"].shape[0]) / eval_dt, 1),
+           "eval_compile_s": round(eval_compile, 2),
            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
            "flops_per_step": round(flops_per_step), "matmul_gflops": round(gf, 1),
            "matmul_bf16_gflops": round(gf16, 1),
