@@ -1,0 +1,90 @@
+"""zson_jax's training throughput beside the batched PyTorch peer, alternately in one window:
+`python experiments/bench_peer.py [--sizes 16,64,256,1024] [--seconds 20] [--rounds 2] [--peer FILE]`.
+
+For each size, zson_jax's `python -m zson_jax.bench num_envs=N` (SSNet, 20-step rollouts, bfloat16 LSTM
+product) and the peer `torch_a2c_batched.py N 20 SECONDS bf16 eager` (../shared/peers: the same SSNet and
+update in plain PyTorch, bfloat16 autocast) run one after the other, `rounds` times, best of each kept.
+PyTorch is installed into a side environment (~/.cache/zson_jax/torch-peer-venv), never the project's.
+Writes the table, with the float32 and bfloat16 matrix-product rates the bench measured in the same run,
+between the markers of docs/performance.md's section "Against the PyTorch peer", and prints it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+VENV = Path.home() / ".cache" / "zson_jax" / "torch-peer-venv"
+BEGIN, END = "<!-- bench_peer: begin -->", "<!-- bench_peer: end -->"
+
+
+def torch_python() -> Path:
+    py = VENV / "bin" / "python"
+    if not (py.exists() and subprocess.run([py, "-c", "import torch"], capture_output=True).returncode == 0):
+        subprocess.run([sys.executable, "-m", "venv", str(VENV)], check=True)
+        subprocess.run([py, "-m", "pip", "install", "-q", "numpy", "torch"], check=True)
+    return py
+
+
+def ours(n: int) -> dict:
+    r = subprocess.run([sys.executable, "-m", "zson_jax.bench", f"num_envs={n}", "rollout_steps=20",
+                        "eval_episodes_per_room=1"], capture_output=True, text=True, check=True)
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def peer(py: Path, script: Path, n: int, seconds: float) -> tuple[float, str]:
+    r = subprocess.run([py, str(script), str(n), "20", str(seconds), "bf16", "eager"], capture_output=True,
+                       text=True, check=True)
+    out = r.stdout.strip().splitlines()[-1]
+    return float(re.search(r"SPS=(\d+)", out).group(1)), out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", default="16,64,256,1024")
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--peer", default=str(ROOT.parent / "shared" / "peers" / "torch_a2c_batched.py"))
+    args = ap.parse_args()
+    py = torch_python()
+    version = subprocess.run([py, "-c", "import torch; print(torch.__version__)"], capture_output=True,
+                             text=True).stdout.strip()
+    rows, rates = [], []
+    for n in map(int, args.sizes.split(",")):
+        best_ours, best_peer, mfu = 0.0, 0.0, 0.0
+        for _ in range(args.rounds):
+            o = ours(n)
+            if o["train_sps"] > best_ours:
+                best_ours, mfu = o["train_sps"], o["mfu_bf16"]
+            rates.append((o["matmul_gflops"], o["matmul_bf16_gflops"]))
+            best_peer = max(best_peer, peer(py, Path(args.peer), n, args.seconds)[0])
+        rows.append((n, best_ours, best_peer, mfu))
+        print(json.dumps({"num_envs": n, "zson_jax_train_sps": best_ours, "peer_sps": best_peer,
+                          "ratio": round(best_ours / best_peer, 2), "mfu_bf16": mfu}), flush=True)
+    f32 = [a for a, _ in rates]
+    b16 = [b for _, b in rates]
+    table = [BEGIN, f"Measured {time.strftime('%Y-%m-%d')} by `python experiments/bench_peer.py` (PyTorch {version}, "
+             f"eager, bfloat16 autocast; zson_jax bfloat16 LSTM product; best of {args.rounds} alternating rounds; "
+             f"float32 product {min(f32):.0f}-{max(f32):.0f} GFLOP/s, bfloat16 {min(b16):.0f}-{max(b16):.0f} GFLOP/s "
+             f"in the same run):", "",
+             "| num_envs | zson_jax train_sps | PyTorch peer SPS | ratio | zson_jax mfu_bf16 |", "|---|---|---|---|---|"]
+    table += [f"| {n:,} | {a:,.0f} | {b:,.0f} | {a / b:.2f} | {m:.3f} |" for n, a, b, m in rows]
+    table.append(END)
+    doc = ROOT / "docs" / "performance.md"
+    text = doc.read_text()
+    if BEGIN in text:
+        text = text[:text.index(BEGIN)] + "\n".join(table) + text[text.index(END) + len(END):]
+    else:
+        text += "\n## Against the PyTorch peer\n\n" + "\n".join(table) + "\n"
+    doc.write_text(text)
+    print("\n".join(table))
+
+
+if __name__ == "__main__":
+    main()
