@@ -127,6 +127,8 @@ def recipe_tables(res: Path) -> list[str]:
                 continue
             evals = [(r["episodes"], r["eval_val"]) for r in map(json.loads, f.read_text().splitlines())
                      if "eval_val" in r]
+            final = json.loads((d / m["dir"] / "eval_scenes=val.json").read_text())  # at the end of training
+            evals.append((None, {g: final[g]["L>=1"] for g in ("unseen", "seen")}))
             secs = sum(json.loads(ln)["seconds"] for ln in (d / m["dir"] / "timing.jsonl").read_text().splitlines())
             key = ", ".join(f"{k}={v}" for k, v in m["settings"].items() if k != "seed")
             groups.setdefault(key, []).append((m["settings"].get("seed"), evals, secs))
@@ -141,7 +143,8 @@ def recipe_tables(res: Path) -> list[str]:
                   f"Split {cfg['split']}, {cfg['total_episodes']:,} episodes per member, evaluations every "
                   f"{cfg['eval_every']:,} episodes on the validation scenes ({cfg['eval_episodes_per_room']} "
                   f"episodes per room type and group). A seed takes off when its final seen SR is at least "
-                  f"{TAKE_OFF:.0f}% (random actions: about 9%). SR in percent; final / best during training; "
+                  f"{TAKE_OFF:.0f}% (random actions: about 9%). SR in percent; final (the evaluation at the end) / best "
+                  f"of the evaluations during training and the final one; "
                   f"per seed in brackets. Update time: of the program its seeds were vmapped in.", "",
                   f"![{d.name}](img/{d.name}.png)", "",
                   "| setting | take off | unseen final / best | seen final / best | update time |",
