@@ -16,7 +16,7 @@ $(VENV)/.installed: pyproject.toml
 # Two workers: the suite is mostly single-threaded compiles and subprocesses (--dist loadgroup, which keeps a
 # module fixture's tests on one worker, measured slower: 501 s against 435 s of pytest on a fresh cache).
 test: setup
-	$(PY) -m pytest -n 2
+	$(PY) -m pytest -n 2 --dist worksteal
 
 # A short real training run (a few minutes on 2 CPU cores) that ends with the evaluation table.
 train: setup
