@@ -13,10 +13,10 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e ".[test]"
 	touch $@
 
-# Two workers: the suite is mostly single-threaded compiles and subprocesses (--dist loadgroup, which keeps a
-# module fixture's tests on one worker, measured slower: 501 s against 435 s of pytest on a fresh cache).
+# Two workers: the suite is mostly single-threaded compiles and subprocesses (--dist loadgroup measured 501 s
+# and --dist worksteal 465 s against 435 s of pytest on a fresh clone: docs/performance.md).
 test: setup
-	$(PY) -m pytest -n 2 --dist worksteal
+	$(PY) -m pytest -n 2
 
 # A short real training run (a few minutes on 2 CPU cores) that ends with the evaluation table.
 train: setup
