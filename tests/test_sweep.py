@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_cli import TINY, assert_user_error, call, kill_after_checkpoint, run
+from test_cli import TINY, assert_user_error, call, kill_after_checkpoint
 
 from zson_jax import sweep
 

@@ -328,7 +328,3 @@ def _resume(members: list[Member], runner, vmapped: bool, ex: Experiment):
     if sharded(ex.cfg):
         runner = Lr.shard_runner(runner, Lr.data_mesh(ex.cfg.devices or None))
     return runner
-
-
-def peak_rss_gib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20

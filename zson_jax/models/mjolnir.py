@@ -164,7 +164,7 @@ class MJOLNIR(Policy):
         every product, A X and X W alike, is one 2-D matrix product with no transpose of the large arrays."""
         dt = self.matmul_dtype
         adj = prepared["adj"]
-        B, n = obs.shape[0], obs.shape[1]
+        n = obs.shape[1]
         prop = lambda x: matmul(adj, x.reshape(n, -1), dt).reshape(x.shape)  # noqa: E731  A X over nodes
         rows = obs.transpose(1, 0, 2)  # (n, B, 5)
         u = obs[..., 0] @ prepared["w0_onehot"]  # (B, d): the one-hot part, the same for every node
