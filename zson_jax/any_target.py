@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from zson_jax.embeddings import class_matrix
+from zson_jax.env import view_cs_max
 from zson_jax.errors import UserError, closest
 from zson_jax.evaluation import MAX_STEPS, scene_pool
 from zson_jax.scenes import NUM_HOR, NUM_ROT, UNREACHABLE, SceneGeometry, clean_positions, pose_index, \
@@ -92,11 +93,7 @@ def target_params(ex, name: str, keep_row: bool, raw_scenes: dict, scenes: str =
         target_ok=np.concatenate([np.asarray(b.target_ok), found[:, None]], 1))
     cs_max = np.asarray(p.cs_max)
     det_class = np.asarray(bank.det_class)
-    row_at = np.asarray(p.row_of_vocab)[det_class]
-    new_cs = np.where((row_at < 0).any(1), 0.0, -np.inf).astype(np.float32)
-    for k in range(det_class.shape[1]):
-        idx = np.flatnonzero(row_at[:, k] >= 0)
-        new_cs[idx] = np.maximum(new_cs[idx], cos[row_at[idx, k]])
+    new_cs = view_cs_max(np.asarray(p.row_of_vocab)[det_class], cos[:, None])[:, 0]
     template = np.asarray(p.obs_template)
     new_template = np.zeros((1,) + template.shape[1:], np.float32)
     new_template[0, :, 4] = cos

@@ -126,14 +126,7 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
     obs_template = np.zeros((cos.shape[1], len(split.rows), 5), np.float32)
     obs_template[:, :, 4] = cos.T
     # The partial reward's CS_max of a pose's view, per target (Algorithm 1): a lookup instead of K gathers.
-    row_at = row_of_vocab[det_class]  # (P, K), -1 where removed or padded (a pad counts as CS 0)
-    # A pose with a padded or removed slot counts CS 0; then a running max over the slots, each over the poses
-    # that have a kept row there (2.3 of the 21 slots on average: 5x faster than over every pose).
-    cs_max = np.where((row_at < 0).any(1)[:, None], np.float32(0), np.float32(-np.inf)) * np.ones(
-        cos.shape[1], np.float32)
-    for k in range(K):
-        idx = np.flatnonzero(row_at[:, k] >= 0)
-        cs_max[idx] = np.maximum(cs_max[idx], cos[row_at[idx, k]])
+    cs_max = view_cs_max(row_of_vocab[det_class], cos)
     dev = lambda x: jnp.asarray(x)  # noqa: E731
     return EnvParams(bank=jax.tree.map(jnp.asarray, bank), cos=dev(cos), cos_t=dev(np.ascontiguousarray(cos.T)),
                      row_of_vocab=dev(row_of_vocab), row_slot=dev(row_slot), slot_feat=dev(slot_feat),
@@ -146,6 +139,19 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
                      num_rooms=dev(np.int32((counts > 0).sum())),
                      partial_reward_scale=jnp.asarray(partial_reward_scale, jnp.float32),
                      extra=jax.tree.map(jnp.asarray, tables(bank, split, glove_path, package)) if tables else {})
+
+
+def view_cs_max(row_at: np.ndarray, cos: np.ndarray) -> np.ndarray:
+    """(P, T) the partial reward's CS_max of each pose's view per target: row_at (P, K) the input row of each
+    detection slot, -1 where removed or padded (a pad counts as CS 0); cos (rows, T)."""
+    # A pose with a padded or removed slot counts CS 0; then a running max over the slots, each over the poses
+    # that have a kept row there (2.3 of the 21 slots on average: 5x faster than over every pose).
+    cs_max = np.where((row_at < 0).any(1)[:, None], np.float32(0), np.float32(-np.inf)) * np.ones(
+        cos.shape[1], np.float32)
+    for k in range(row_at.shape[1]):
+        idx = np.flatnonzero(row_at[:, k] >= 0)
+        cs_max[idx] = np.maximum(cs_max[idx], cos[row_at[idx, k]])
+    return cs_max
 
 
 def use_kernel(cfg: EnvConfig) -> bool:

@@ -11,13 +11,24 @@ drawn as their mean with the range over seeds shaded (`seeds=band`, the default)
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
 
+from zson_jax.config import key_values, parse_overrides
 from zson_jax.errors import UserError, cli, closest
 
-KEYS = {"run_dir": "", "out": "", "x": "episodes", "smooth": "5", "seeds": "band"}
+
+@dataclasses.dataclass
+class PlotConfig:
+    run_dir: str = ""  # given once per run to compare
+    out: str = ""  # default: the first run_dir's curves.png
+    x: str = "episodes"  # episodes, env_steps or update
+    smooth: int = 5  # points of the trailing mean
+    seeds: str = "band"  # band (mean and range over seeds) or lines
+
+
 X_AXES = ("episodes", "env_steps", "update")
 TRAIN_PANELS = (("train_SR", "training SR (%)"), ("train_ep_len", "training episode length"),
                 ("reward_per_step", "reward per step"), ("loss", "loss (policy, value dashed)"),
@@ -25,27 +36,15 @@ TRAIN_PANELS = (("train_SR", "training SR (%)"), ("train_ep_len", "training epis
 
 
 def parse(argv: list[str]) -> tuple[list[Path], dict]:
-    runs, opts = [], {k: v for k, v in KEYS.items() if k != "run_dir"}
-    for arg in argv:
-        if "=" not in arg:
-            raise UserError(f"argument {arg!r} is not key=value" + closest(arg, KEYS))
-        k, v = arg.split("=", 1)
-        if k not in KEYS:
-            raise UserError(f"unknown key {k!r}" + closest(k, KEYS))
-        if k == "run_dir":
-            runs.append(Path(v))
-        else:
-            opts[k] = v
+    pairs = key_values(PlotConfig, argv)  # run_dir may repeat; the other keys typed and checked as usual
+    runs = [Path(v) for k, v in pairs if k == "run_dir"]
+    opts = dataclasses.asdict(parse_overrides(PlotConfig, [f"{k}={v}" for k, v in pairs if k != "run_dir"]))
     if not runs:
         raise UserError("pass run_dir=DIR (a training run or a sweep), once per run to compare")
     if opts["x"] not in X_AXES:
         raise UserError(f"x={opts['x']!r}: must be one of {', '.join(X_AXES)}" + closest(opts["x"], X_AXES))
     if opts["seeds"] not in ("band", "lines"):
         raise UserError(f"seeds={opts['seeds']!r}: must be band or lines")
-    try:
-        opts["smooth"] = int(opts["smooth"])
-    except ValueError:
-        raise UserError(f"smooth={opts['smooth']!r}: expected a value of type int")
     if opts["smooth"] < 1:
         raise UserError(f"smooth={opts['smooth']}: must be positive")
     return runs, opts
