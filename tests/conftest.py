@@ -11,6 +11,9 @@ import pytest
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="zson_jax_test_xla_cache_")
     atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], True)
+# every program, however quick to compile (jax caches only those over 1 s by default): the tests' evaluators and
+# small helpers recur in dozens of runs
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 from zson_jax.ithor import RawScene, SceneObject
 

@@ -32,12 +32,8 @@ CLI_SCRIPT = textwrap.dedent("""
     def read(d):
         return (d / "metrics.jsonl").read_text(), (d / "eval.json").read_text()
     res = {}
-    res["straight"] = call(*TINY, "devices=2", "total_episodes=200", f"out_dir={out / 'a'}")[0]
-    res["first"] = call(*TINY, "devices=2", "total_episodes=100", f"out_dir={out / 'b'}")[0]
-    code, err = call(*TINY, "devices=2", "total_episodes=200", f"out_dir={out / 'b'}", "resume=true")
-    res["resumed"] = code, "resumed from checkpoint" in err
-    res["resumed_equal"] = read(out / "a") == read(out / "b")
-    res["one_device"] = call(*TINY, "total_episodes=200", f"out_dir={out / 'c'}")[0]
+    res["straight"] = call(*TINY, "devices=2", "total_episodes=100", f"out_dir={out / 'a'}")[0]
+    res["one_device"] = call(*TINY, "total_episodes=100", f"out_dir={out / 'c'}")[0]
     res["differs_from_one_device"] = read(out / "a")[0] != read(out / "c")[0]
     res["devices=3"] = call(*TINY, "devices=3", f"out_dir={out / 'd'}")
     res["num_envs=5"] = call(*TINY, "devices=2", "num_envs=5", f"out_dir={out / 'e'}")
@@ -69,27 +65,37 @@ def one_error_line(err: str) -> str:
     return lines[0]
 
 
-def test_two_processes_equal_two_devices_and_resume(tmp_path):
-    """Two processes, stopped at 100 episodes and resumed to 200 (restored into the sharded layout), equal one
-    process on two forced host devices run straight to 200, bit for bit; that run is its own program (not the
-    one-device one), and impossible device counts are one error line each."""
+def test_two_processes_killed_resumed_equal_two_devices(tmp_path):
+    """Two processes, one killed mid-run (the other ends with one error line) and both resumed (restored into the
+    sharded layout), equal one process on two forced host devices run straight to 100 episodes, bit for bit; that
+    run is its own program (not the one-device one), and impossible device counts are one error line each."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     r = subprocess.run([sys.executable, "-c", CLI_SCRIPT, str(tmp_path)], capture_output=True, text=True, env=env,
                        timeout=500)
     assert r.returncode == 0 and "RESULT " in r.stdout, r.stderr[-3000:]
     res = json.loads(r.stdout.split("RESULT ", 1)[1])
     assert res["straight"] == 0 and res["one_device"] == 0 and res["differs_from_one_device"]
-    assert res["first"] == 0 and res["resumed"] == [0, True] and res["resumed_equal"]  # restored, re-sharded
     code, err = res["devices=3"]
     assert code == 2 and err.strip() == "error: devices=3: this machine has 2 device(s)", err
     code, err = res["num_envs=5"]
     assert code == 2 and err.strip() == "error: num_envs=5 does not split evenly over 2 devices", err
     assert not (tmp_path / "d").exists() and not (tmp_path / "e").exists()
-    args = [*TINY, "peer_timeout=120"]
+    # Two processes, one of them SIGKILLed mid-run: the other stops with one error line; both resumed from the
+    # last checkpoint (restored into the sharded layout) finish with what the straight run wrote.
     d = tmp_path / "two"
-    out = finish(launch([*args, "total_episodes=100", f"out_dir={d}"], free_port()))
-    assert all(rc == 0 for rc, _, _ in out), [e[-2000:] for _, _, e in out]
-    out = finish(launch([*args, "total_episodes=200", f"out_dir={d}", "resume=true"], free_port()))
+    procs = launch([*TINY, "total_episodes=100", "peer_timeout=10", f"out_dir={d}"], free_port())
+    deadline = time.time() + 240
+    while time.time() < deadline and not any(c.name.isdigit() for c in (d / "checkpoints").glob("*")):
+        time.sleep(0.05)
+    procs[1].send_signal(signal.SIGKILL)
+    t0 = time.time()
+    rc, _, err = finish(procs[:1], timeout=120)[0]
+    assert not (d / "eval.json").exists(), "the run finished before a process could be killed"
+    assert rc == 2 and time.time() - t0 < 60
+    # the failed all-reduce (gloo sees the connection reset), or the watchdog if the collective just waits
+    assert one_error_line(err).startswith("error: process 0:") and "another process of the run stopped" in err
+    out = finish(launch([*TINY, "total_episodes=100", "peer_timeout=120", f"out_dir={d}", "resume=true"],
+                        free_port()))
     assert all(rc == 0 for rc, _, _ in out), [e[-2000:] for _, _, e in out]
     assert "resumed from checkpoint" in out[0][2]
     assert "| SSNet (this run" in out[0][1] and out[1][1] == ""  # process 0 alone reports
@@ -99,36 +105,20 @@ def test_two_processes_equal_two_devices_and_resume(tmp_path):
     assert sorted(p.name for p in d.iterdir()) == sorted(p.name for p in ref.iterdir())
 
 
-def test_a_killed_process_ends_the_other_with_an_error(tmp_path):
-    d = tmp_path / "kill"
-    procs = launch([*TINY, "total_episodes=1000000", "peer_timeout=10", f"out_dir={d}"], free_port())
-    deadline = time.time() + 240
-    while time.time() < deadline and not ((d / "metrics.jsonl").exists() and (d / "metrics.jsonl").read_text()):
-        time.sleep(0.2)
-    assert (d / "metrics.jsonl").exists(), "the run did not start"
-    procs[1].send_signal(signal.SIGKILL)
-    t0 = time.time()
-    rc, _, err = finish(procs[:1], timeout=120)[0]
-    assert rc == 2 and time.time() - t0 < 60
-    # the failed all-reduce (gloo sees the connection reset), or the watchdog if the collective just waits
-    assert one_error_line(err).startswith("error: process 0:") and "another process of the run stopped" in err
-    assert (d / "checkpoints").exists() and not (d / "eval.json").exists()
-
-
 def test_unreachable_coordinator_and_mismatched_settings(tmp_path):
     # Process 1 without a coordinator, and process 0 alone (it hosts the coordinator; its peer never comes),
-    # side by side; then two processes given different settings.
-    p1, p0 = free_port(), free_port()
+    # side by side, and two processes given different settings.
+    p1, p0, port = free_port(), free_port(), free_port()
     procs = launch([*TINY, f"out_dir={tmp_path / 'a'}"], p1, ids=[1], env={"ZSON_INIT_TIMEOUT": "5"}) + \
         launch([*TINY, f"out_dir={tmp_path / 'a'}"], p0, ids=[0], env={"ZSON_INIT_TIMEOUT": "5"})
+    # meanwhile (the two above mostly wait), two processes given different settings
+    mismatched = [launch([*TINY, f"lr={lr}", f"out_dir={tmp_path / 'b'}"], port, ids=[i])[0]
+                  for i, lr in ((0, "1e-3"), (1, "2e-3"))]
     (rc1, _, err1), (rc0, _, err0) = finish(procs, timeout=120)
     assert rc1 == 2 and f"process 1: could not join the 2 processes at 127.0.0.1:{p1} within 5 s" in \
         one_error_line(err1)
     assert rc0 == 2 and "process 0: could not join the 2 processes" in one_error_line(err0)
     assert not (tmp_path / "a").exists()
-    port = free_port()
-    procs = [launch([*TINY, f"lr={lr}", f"out_dir={tmp_path / 'b'}"], port, ids=[i])[0]
-             for i, lr in ((0, "1e-3"), (1, "2e-3"))]
-    for rc, _, err in finish(procs, timeout=180):
+    for rc, _, err in finish(mismatched, timeout=180):
         assert rc == 2 and "the processes were given different settings" in one_error_line(err)
     assert not (tmp_path / "b").exists()

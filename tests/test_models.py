@@ -237,13 +237,35 @@ def test_view_grid_on_a_hand_made_scene():
     assert tokens[1, 48] == viewgrid.FLOOR  # bottom-right cell looking down at an empty floor
 
 
+@pytest.fixture(scope="module")
+def eight_scenes(tmp_path_factory):
+    """A scene file of eight real iTHOR floorplans, a training and a test one per room type: ZS-Baseline's view
+    grids of these build in seconds, those of all 120 scenes in half a minute."""
+    import dataclasses
+
+    from zson_jax.ithor import IMPORT_FORMAT, read_package, write_package
+    from zson_jax.scenes import load_bank
+
+    raw = read_package()
+    names = [f"FloorPlan{base + i}" for base in (0, 200, 300, 400) for i in (1, 21)]
+    path = tmp_path_factory.mktemp("eight") / "eight.json.gz"
+    write_package([dataclasses.replace(raw[n], room_type=raw[n].room, split="train" if raw[n].is_train else "test")
+                   for n in names], path, {"test": "eight iTHOR scenes"}, fmt=IMPORT_FORMAT)
+    return path, load_bank(path)
+
+
 @pytest.mark.parametrize("name", ["ssnet", "zs_baseline", "mjolnir"])
-def test_short_training_run_per_model(bank, name):
-    """Three updates through make_train: finite losses, parameters that move, the model's observation shape."""
-    b, _ = bank
+def test_short_training_run_per_model(bank, eight_scenes, name):
+    """Three updates through make_train: finite losses, parameters that move, the model's observation shape
+    (ZS-Baseline on eight scenes: its view grids of the 120 would take this test half a minute)."""
     split = parse_split("18_4")
     spec = models.get(name)
-    ep = E.make_params(b, split, tables=spec.tables)
+    if name == "zs_baseline":
+        package, (b, _) = eight_scenes
+        ep = E.make_params(b, split, tables=spec.tables, package=str(package))
+    else:
+        b, _ = bank
+        ep = E.make_params(b, split, tables=spec.tables)
     static = Lr.StaticConfig(env=E.EnvConfig(num_rows=len(split.rows)), model=name, num_envs=4, rollout_steps=5)
     init, update, chunk, train, _ = Lr.make_train(static)
     r0 = jax.jit(init)(jax.random.PRNGKey(0), Lr.HParams.make(lr=1e-3), ep)

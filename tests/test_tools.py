@@ -10,21 +10,18 @@ from PIL import Image
 from test_cli import TINY, assert_user_error, call
 
 
-# The tests of the tiny run share one worker under pytest-xdist (`--dist loadgroup`), so it is trained once.
-tools = pytest.mark.xdist_group("tools")
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """A 200-episode run with evaluations during training, and a two-seed sweep of 60 episodes."""
-    d = tmp_path_factory.mktemp("tools")
-    run = d / "run"
-    r = call("zson_jax.train", *TINY, "total_episodes=200", "eval_every=100", f"out_dir={run}")
+def test_plots_and_pictures_of_a_tiny_run(tmp_path):
+    """One test, so that the run is trained once on one worker: a 100-episode run with evaluations during
+    training, and a two-seed sweep of 30 episodes; then the checks of the plots and the episode pictures."""
+    run, sweep = tmp_path / "run", tmp_path / "sweep"
+    r = call("zson_jax.train", *TINY, "total_episodes=100", "eval_every=50", f"out_dir={run}")
     assert r.returncode == 0, r.stderr[-2000:]
-    sweep = d / "sweep"
-    r = call("zson_jax.sweep", *TINY, "total_episodes=60", "seed=0,1", f"out_dir={sweep}")
+    r = call("zson_jax.sweep", *TINY, "total_episodes=30", "seed=0,1", f"out_dir={sweep}")
     assert r.returncode == 0, r.stderr[-2000:]
-    return run, sweep
+    for check in (plot_runs_and_sweeps, plot_bad_input, visualize_writes_one_frame_per_step, visualize_bad_input):
+        out = tmp_path / check.__name__
+        out.mkdir()
+        check((run, sweep), out)
 
 
 def png_size(path):
@@ -33,8 +30,7 @@ def png_size(path):
         return im.size
 
 
-@tools
-def test_plot_runs_and_sweeps(tiny_run, tmp_path):
+def plot_runs_and_sweeps(tiny_run, tmp_path):
     run, sweep = tiny_run
     r = call("zson_jax.plot", f"run_dir={run}")
     assert r.returncode == 0, r.stderr
@@ -51,11 +47,10 @@ def test_plot_runs_and_sweeps(tiny_run, tmp_path):
     assert sorted(s for s, _ in entry["seeds"]) == ["0", "1"]
     evals = eval_series(read_metrics(run), "episodes")
     assert {k[:2] for k in evals} == {("eval", "unseen"), ("eval", "seen")}
-    assert len(evals[("eval", "seen", "SR")][0]) == 2  # at 100 and 200 episodes
+    assert len(evals[("eval", "seen", "SR")][0]) == 2  # at 50 and 100 episodes
 
 
-@tools
-def test_plot_bad_input(tiny_run, tmp_path):
+def plot_bad_input(tiny_run, tmp_path):
     run, _ = tiny_run
     assert_user_error(call("zson_jax.plot"), "pass run_dir=DIR")
     assert_user_error(call("zson_jax.plot", f"run_dir={tmp_path / 'none'}"), "no such directory")
@@ -77,8 +72,7 @@ def test_trailing_mean():
     assert json.dumps(list(trailing_mean([1.0], 5))) == "[1.0]"
 
 
-@tools
-def test_visualize_writes_one_frame_per_step(tiny_run, tmp_path):
+def visualize_writes_one_frame_per_step(tiny_run, tmp_path):
     run, _ = tiny_run
     from zson_jax import evaluation as EV
     from zson_jax.run import load_run
@@ -111,8 +105,7 @@ def test_visualize_writes_one_frame_per_step(tiny_run, tmp_path):
         assert (tmp_path / f"{choice}.gif").exists() and (tmp_path / f"{choice}.png").exists()
 
 
-@tools
-def test_visualize_bad_input(tiny_run, tmp_path):
+def visualize_bad_input(tiny_run, tmp_path):
     run, _ = tiny_run
     assert_user_error(call("zson_jax.visualize", f"run_dir={run}", "episode=100000"), "the group has episodes 0..")
     assert_user_error(call("zson_jax.visualize", f"run_dir={run}", "episode=first"), "an index, best, worst or random")

@@ -11,6 +11,7 @@ same number of updates as it would alone. Each member checkpoints and resumes on
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import signal
@@ -128,6 +129,12 @@ def _take(tree, i):
     return jax.tree.map(lambda x: x[i], tree)
 
 
+@jax.jit
+def _member(runner, i):
+    """Member i of a vmapped runner: one compiled call (per-leaf indexing outside jit is one dispatch per leaf)."""
+    return _take(runner, i)
+
+
 def _stack(trees):
     return jax.tree.map(lambda *x: jnp.stack(x), *trees)
 
@@ -135,10 +142,13 @@ def _stack(trees):
 def _finite(m, params, vmapped):
     """Per member: the chunk's loss and gradient norm and all parameters finite."""
     ok = np.isfinite(np.asarray(m["loss"])) & np.isfinite(np.asarray(m["grad_norm"]))
+    return np.atleast_1d(ok & np.asarray(_params_finite(params, vmapped)))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _params_finite(params, vmapped):
     axes = (lambda x: tuple(range(1, x.ndim))) if vmapped else (lambda x: None)
-    for x in jax.tree.leaves(params):
-        ok &= np.asarray(jnp.all(jnp.isfinite(x), axis=axes(x)))
-    return np.atleast_1d(ok)
+    return functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(x), axis=axes(x)) for x in jax.tree.leaves(params)])
 
 
 @jax.jit
@@ -212,7 +222,7 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
                 mi = _take(m, i) if vmapped else m
                 if not ok[i]:
                     if mb.ckpt.latest() is None:
-                        mb.ckpt.save(mb.host["updates"], _take(runner, i) if vmapped else runner, mb.host)
+                        mb.ckpt.save(mb.host["updates"], _member(runner, i) if vmapped else runner, mb.host)
                     mb.failed = (f"NaN or inf in training at update {mb.host['updates'] + 1}.."
                                  f"{mb.host['updates'] + int(mi['updates'])}; stopped, the last good checkpoint "
                                  f"({mb.ckpt.latest()}) is kept")
@@ -232,9 +242,10 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
                            "episodes": mb.host["episodes"] + int(mi["episodes"]),
                            "env_steps": mb.host["env_steps"] + int(mi["steps"])}
                 rec = chunk_record(mi, mb.host)
-                state = _take(runner, i) if vmapped else runner
+                state = None if vmapped else runner  # a member's slice only where it is evaluated or saved
                 if mb.host["episodes"] >= mb.next_eval:
                     if main:
+                        state = _member(runner, i) if state is None else state
                         res = ex.evaluate(D.host(state.params), episodes, seed=mb.cfg.eval_seed)
                         rec["eval" + ("" if not tag else "_" + ex.cfg.eval_scenes)] = {
                             g: res[g]["L>=1"] if res[g] else None for g in EV.GROUPS}
@@ -250,7 +261,7 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
                     tf.flush()
                 # A member that has just finished checkpoints now, so that a resume knows it is done.
                 if mb.host["updates"] - mb.last_ckpt >= mb.cfg.checkpoint_every or not mb.active:
-                    mb.ckpt.save(mb.host["updates"], state, mb.host)
+                    mb.ckpt.save(mb.host["updates"], _member(runner, i) if state is None else state, mb.host)
                     mb.last_ckpt = mb.host["updates"]
             bar.update(progress() - seen)
             seen = progress()
@@ -263,7 +274,7 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
             bar.close()
         for i, mb in enumerate(members):
             if mb.failed is None and mb.ckpt.latest() != mb.host["updates"]:
-                mb.ckpt.save(mb.host["updates"], _take(runner, i) if vmapped else runner, mb.host)
+                mb.ckpt.save(mb.host["updates"], _member(runner, i) if vmapped else runner, mb.host)
     finally:
         signal.signal(signal.SIGINT, old_handler)
         for mf, tf in files:
@@ -290,7 +301,7 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
         if mb.failed:
             results.append(None)
             continue
-        params = D.host((_take(runner, i) if vmapped else runner).params)
+        params = D.host((_member(runner, i) if vmapped else runner).params)
         res = ex.evaluate(params, episodes, seed=mb.cfg.eval_seed)
         atomic_write(mb.out / f"eval{tag}.json", json.dumps(res, indent=1))
         atomic_write(mb.out / f"eval_random{tag}.json", json.dumps(rnd, indent=1))
