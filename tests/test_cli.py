@@ -15,6 +15,7 @@ import pytest
 
 TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=10",
         "eval_episodes_per_room=2"]
+XLA_TINY = [*TINY, "attention=xla"]
 
 
 def run(module, *args, env=None, timeout=300):
@@ -58,6 +59,8 @@ def assert_user_error(r, msg):
     (["total_episodes=-5"], "total_episodes=-5: must be positive"),
     (["lr=0"], "lr=0.0: must be positive"),
     (["model=ssnt"], "unknown model 'ssnt': models are ssnet, zs_baseline, mjolnir, random"),
+    (["attention=kernl"], "attention='kernl': must be one of auto, kernel, xla (did you mean: kernel"),
+    (["attention=kernel", "model=mjolnir"], "attention=kernel is SSNet's self-attention; model=mjolnir"),
     (["model=random"], "model=random has no parameters to train; evaluate it with"),
     (["model=mjolnir", "self_attention=false"], "self_attention=false is SSNet's ablation"),
     (["matmul_dtype=float16"], "matmul_dtype='float16': must be one of float32, bfloat16"),
@@ -148,10 +151,12 @@ def test_random_model_evaluates_without_a_run(tmp_path):
 
 
 def test_reproducible_and_guarded_out_dir(tmp_path):
+    # The reference was recorded before the attention kernel, with XLA's attention (what attention=xla keeps, and
+    # what a run whose config.json lacks the key resumes and evaluates with).
     # Reproducible: the same command gives, byte for byte, what it gave in another process at another commit
     # (the stored reference), so a second run here would add nothing.
     a, b = tmp_path / "a", tmp_path / "b"
-    r = run("zson_jax.train", *TINY, "total_episodes=60", f"out_dir={a}")
+    r = run("zson_jax.train", *XLA_TINY, "total_episodes=60", f"out_dir={a}")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "| SSNet (this run" in r.stdout and "| Random (same evaluator) |" in r.stdout
     ma, ea = read_run(a)
@@ -161,8 +166,8 @@ def test_reproducible_and_guarded_out_dir(tmp_path):
     assert "packages" in json.loads((a / "versions.json").read_text())
     # a second run into the same directory without resume is refused; nothing there is touched
     before = {p: p.read_bytes() for p in a.iterdir() if p.is_file()}
-    assert_user_error(call("zson_jax.train", *TINY, "total_episodes=60", f"out_dir={a}"), "already holds a run")
-    assert_user_error(call("zson_jax.train", *TINY, "total_episodes=60", "lr=0.002", f"out_dir={a}", "resume=true"),
+    assert_user_error(call("zson_jax.train", *XLA_TINY, "total_episodes=60", f"out_dir={a}"), "already holds a run")
+    assert_user_error(call("zson_jax.train", *XLA_TINY, "total_episodes=60", "lr=0.002", f"out_dir={a}", "resume=true"),
                       "from a different config (lr: 0.0007 -> 0.002)")
     assert before == {p: p.read_bytes() for p in a.iterdir() if p.is_file()}
     # evaluate reproduces the run's own evaluation from its last checkpoint, byte for byte
@@ -179,11 +184,11 @@ def test_reproducible_and_guarded_out_dir(tmp_path):
     assert (a / "eval.json").read_bytes() == own
     # extending the finished run gives what a run of that length from scratch gives, and config.json then
     # states the new length
-    r = call("zson_jax.train", *TINY, "total_episodes=90", f"out_dir={a}", "resume=true")
+    r = call("zson_jax.train", *XLA_TINY, "total_episodes=90", f"out_dir={a}", "resume=true")
     assert r.returncode == 0, r.stderr[-2000:]
     saved = json.loads((a / "config.json").read_text())
     assert saved["total_episodes"] == 90 and saved["resume"] is False
-    r = call("zson_jax.train", *TINY, "total_episodes=90", f"out_dir={b}_90")
+    r = call("zson_jax.train", *XLA_TINY, "total_episodes=90", f"out_dir={b}_90")
     assert r.returncode == 0, r.stderr[-2000:]
     assert read_run(a) == read_run(Path(f"{b}_90"))
 

@@ -165,3 +165,69 @@ def test_kernel_with_one_side_unbatched_and_refusing_batched_tables(params):
     stacked = jax.tree.map(lambda x: jnp.stack([x, x]), ep)  # a vmap over the tables themselves
     with pytest.raises(Exception, match="use observe=xla"):
         jax.jit(jax.vmap(lambda e: E.observe(e, jnp.int32(5), jnp.int32(2), True)))(stacked).block_until_ready()
+
+
+# --- the self-attention kernel (csrc/attend.cc) -----------------------------------------------------------
+
+def _attention_inputs(params, num_poses, B=64, seed=0):
+    """Queries, keys and values of the real observations of B random poses (SSNet's untrained projections) and
+    a random output cotangent."""
+    from zson_jax.models.ssnet import SSNet
+    from zson_jax.models.layers import lstm_carry
+
+    ep = params["14_8"]
+    rng = np.random.default_rng(seed)
+    pose = jnp.asarray(rng.integers(0, num_poses, B), jnp.int32)
+    target = jnp.asarray(rng.integers(0, 22, B), jnp.int32)
+    obs = jax.vmap(lambda p, t: E.observe(ep, p, t))(pose, target)
+    model = SSNet()
+    variables = model.init(jax.random.PRNGKey(seed), lstm_carry(B), obs, jnp.zeros((B, NUM_ACTIONS)))
+    w = variables["params"]
+    q, k, v = (obs @ w[name]["kernel"] * 3.0 for name in ("query", "key", "value"))  # sharper weights than at init
+    return q, k, v, jnp.asarray(rng.normal(size=q.shape).astype(np.float32))
+
+
+def test_attention_kernel_matches_xla_forward_and_backward(params, bank):
+    from zson_jax.models.layers import attend, attend_kernel
+
+    assert kernels.attend_unavailable_reason() is None
+    for q, k, v, g in (_attention_inputs(params, bank[0].next_pose.shape[0]),
+                       tuple(jnp.asarray(np.random.default_rng(1).normal(size=(32, 93, 5)).astype(np.float32) * s)
+                             for s in (2.0, 2.0, 1.0, 1.0))):
+        outs = []
+        for f in (attend, attend_kernel):
+            y, vjp = jax.vjp(jax.jit(f), q, k, v)
+            outs.append((y, *vjp(g)))
+        # float32 rounding (other summation orders, exp as a polynomial of about 1 ulp), which the real
+        # observations' sharp weights amplify to a few 1e-5 of the largest gradient
+        for a, b in zip(outs[1], outs[0]):
+            chex.assert_trees_all_close(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
+
+
+def test_attention_kernel_under_vmap_and_with_nan(params, bank):
+    from zson_jax.models.layers import attend_kernel
+
+    q, k, v, _ = _attention_inputs(params, bank[0].next_pose.shape[0], B=24)
+    whole = jax.jit(attend_kernel)(q, k, v)
+    split = jax.vmap(attend_kernel)(*(x.reshape(3, 8, 93, 5) for x in (q, k, v)))  # a sweep's members
+    np.testing.assert_array_equal(np.asarray(split).reshape(whole.shape), np.asarray(whole))
+    one = jax.vmap(attend_kernel, in_axes=(0, None, None))(q[:4], k[0], v[0])  # one side unbatched
+    np.testing.assert_array_equal(np.asarray(one[2]), np.asarray(jax.jit(attend_kernel)(q[2:3], k[:1], v[:1])[0]))
+    y = jax.jit(attend_kernel)(q.at[5, 7, 2].set(jnp.nan), k, v)  # a NaN reaches its environment's output only
+    bad = np.isnan(np.asarray(y)).any(axis=(1, 2))
+    assert bad[5] and bad.sum() == 1
+
+
+def test_training_with_the_attention_kernel_follows_xla(params):
+    ep = params["14_8"]
+    out = []
+    for attention in ("xla", "kernel"):
+        static = Lr.StaticConfig(env=E.EnvConfig(num_rows=93), num_envs=16, rollout_steps=10, updates_per_call=3,
+                                 attention=attention)
+        init, _, chunk, _, _ = Lr.make_train(static)
+        hp = Lr.HParams.make(lr=1e-3)
+        runner, metrics = jax.jit(chunk)(jax.jit(init)(jax.random.PRNGKey(0), hp, ep), hp, ep)
+        out.append((runner.params, metrics["loss"]))
+    # three updates later the parameters differ from the XLA path's by float32 rounding only
+    chex.assert_trees_all_close(out[1][0], out[0][0], rtol=1e-4, atol=1e-6)
+    chex.assert_trees_all_close(out[1][1], out[0][1], rtol=1e-4)

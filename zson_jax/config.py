@@ -17,6 +17,7 @@ class TrainConfig:
     self_attention: bool = True
     matmul_dtype: str = "bfloat16"  # of the LSTM's product (95% of the FLOPs): bfloat16 with float32 sums, or float32
     observe: str = "auto"  # how observations are built, same bits: kernel (CPU), xla, auto (kernel on 1 CPU device)
+    attention: str = "auto"  # SSNet's self-attention: kernel (CPU), xla, auto (kernel on 1 CPU device from 64 envs); float32 rounding apart
     partial_reward: bool = True
     partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
     seed: int = 0
@@ -55,7 +56,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 # Keys added after runs were recorded, with the value those runs used (their config.json lacks the key).
-LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "", "num_processes": 1}
+LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "", "num_processes": 1,
+                   "attention": "xla"}
 
 
 def from_saved(saved: dict) -> dict:
@@ -162,6 +164,21 @@ def validate(cfg):
                             + closest(cfg.observe, OBSERVE_IMPLS))
         if cfg.observe == "kernel":
             use_kernel(EnvConfig(num_rows=1, observe="kernel"))  # builds it now: an error before any output
+    if hasattr(cfg, "attention"):
+        impls = ("auto", "kernel", "xla")
+        if cfg.attention not in impls:
+            raise UserError(f"attention={cfg.attention!r}: must be one of {', '.join(impls)}"
+                            + closest(cfg.attention, impls))
+        if cfg.attention == "kernel":
+            model, sa = getattr(cfg, "model", "ssnet"), getattr(cfg, "self_attention", True)
+            if model != "ssnet" or not sa:
+                raise UserError(f"attention=kernel is SSNet's self-attention; model={model} self_attention="
+                                f"{str(sa).lower()} has none")
+            from zson_jax import kernels
+
+            reason = kernels.attend_unavailable_reason()  # builds it now: an error before any output
+            if reason:
+                raise UserError(f"attention=kernel: the attention kernel is unavailable ({reason})")
     if getattr(cfg, "model", ""):
         from zson_jax import models
 

@@ -1,7 +1,8 @@
 """Hand-written CPU kernels, built on first use and called through XLA's FFI.
 
-One for now: the SSNet observation (csrc/observe.cc; env.observe explains the layout and keeps the XLA
-path, which GPUs and sharded runs use). The source is compiled once per machine with the system's C++
+Two: the SSNet observation (csrc/observe.cc; env.observe explains the layout and keeps the XLA path, which
+GPUs and sharded runs use) and SSNet's self-attention, forward and backward (csrc/attend.cc; models.layers
+holds the XLA formulation and picks between them). Each source is compiled once per machine with the system's C++
 compiler (`$CXX`, else `c++`) against the FFI headers that jaxlib ships, into the scene bank's cache
 (`scenes.cache_dir()`: `$ZSON_CACHE`, else ~/.cache/zson_jax), named by a hash of the source, jaxlib's
 version and the flags, so that an edit or an upgrade rebuilds it. Where no compiler is found or the build
@@ -28,16 +29,32 @@ import jax.numpy as jnp
 from zson_jax.scenes import cache_dir
 
 OBSERVE_TARGET = "zson_observe"
+ATTEND_FORWARD, ATTEND_BACKWARD = "zson_attend_forward", "zson_attend_backward"
 FLAGS = ["-O3", "-std=c++17", "-shared", "-fPIC", "-w"]  # no -march: the cache may be shared between hosts
+# the attention's reductions vectorized (omp simd, no OpenMP runtime), its products fused, for this host's vector
+# units (its library is keyed by the CPU's feature flags too, so another host builds its own)
+ATTEND_FLAGS = ["-fopenmp-simd", "-ffp-contract=fast", "-march=native", "-mprefer-vector-width=512"]
 
 
-def _build(src: Path) -> Path:
+def _cpu_features() -> bytes:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((ln for ln in f if ln.startswith("flags")), "").encode()
+    except OSError:
+        import platform
+
+        return platform.processor().encode()
+
+
+def _build(src: Path, extra: tuple[str, ...] = ()) -> Path:
     import jaxlib
 
     cxx = os.environ.get("CXX", "c++")
     if shutil.which(cxx) is None:
         raise RuntimeError(f"no C++ compiler ({cxx!r} not found; set CXX)")
-    key = hashlib.sha256(src.read_bytes() + jaxlib.__version__.encode() + " ".join([cxx] + FLAGS).encode())
+    flags = FLAGS + list(extra)
+    key = hashlib.sha256(src.read_bytes() + jaxlib.__version__.encode() + " ".join([cxx] + flags).encode()
+                         + (_cpu_features() if "-march=native" in flags else b""))
     lib = cache_dir() / f"{src.stem}-{key.hexdigest()[:16]}.so"
     if lib.exists():
         return lib
@@ -45,7 +62,7 @@ def _build(src: Path) -> Path:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)  # build beside, then rename: no torn file
     os.close(fd)
     try:
-        cmd = [cxx, *FLAGS, f"-I{jax.ffi.include_dir()}", str(src), "-o", tmp]
+        cmd = [cxx, *flags, f"-I{jax.ffi.include_dir()}", str(src), "-o", tmp]
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:
             last = (res.stderr.strip().splitlines() or ["?"])[-1]
@@ -70,10 +87,10 @@ def unavailable_reason() -> str | None:
 
 
 @lru_cache(maxsize=None)
-def warn_unavailable(reason: str) -> None:
-    """One stderr line per process when observe=auto falls back to the XLA path."""
-    print(f"zson_jax: observation kernel unavailable ({reason}); using the XLA path, same results",
-          file=sys.stderr)
+def warn_unavailable(reason: str, what: str = "observation kernel") -> None:
+    """One stderr line per process when observe=auto or attention=auto falls back to the XLA path."""
+    same = "same results" if what == "observation kernel" else "equal to float32 rounding"
+    print(f"zson_jax: {what} unavailable ({reason}); using the XLA path, {same}", file=sys.stderr)
 
 
 def observe(pose, target, det_offset, det_row, det_feat, obs_template):
@@ -87,3 +104,37 @@ def observe(pose, target, det_offset, det_row, det_feat, obs_template):
     shape = jnp.broadcast_shapes(pose.shape, target.shape) + (n, 5)
     call = jax.ffi.ffi_call(OBSERVE_TARGET, jax.ShapeDtypeStruct(shape, jnp.float32), vmap_method="expand_dims")
     return call(pose.astype(jnp.int32), target.astype(jnp.int32), det_offset, det_row, det_feat, obs_template)
+
+
+@lru_cache(maxsize=None)
+def attend_unavailable_reason() -> str | None:
+    """None once the attention kernels are built and registered (the first call builds them), else why not."""
+    try:
+        with resources.as_file(resources.files("zson_jax") / "csrc" / "attend.cc") as src:
+            lib = ctypes.CDLL(str(_build(Path(src), tuple(ATTEND_FLAGS))))
+        jax.ffi.register_ffi_target(ATTEND_FORWARD, jax.ffi.pycapsule(lib.ZsonAttendForward), platform="cpu")
+        jax.ffi.register_ffi_target(ATTEND_BACKWARD, jax.ffi.pycapsule(lib.ZsonAttendBackward), platform="cpu")
+    except (OSError, RuntimeError, AttributeError) as e:
+        return str(e)
+    return None
+
+
+def _attend_ready():
+    reason = attend_unavailable_reason()
+    if reason:
+        raise RuntimeError(f"attention kernel unavailable: {reason}")
+
+
+def attend_forward(q, k, v):
+    """softmax(q k^T) v over (..., n, d) float32 arrays (every leading axis a batch of independent rows)."""
+    _attend_ready()
+    call = jax.ffi.ffi_call(ATTEND_FORWARD, jax.ShapeDtypeStruct(q.shape, jnp.float32), vmap_method="broadcast_all")
+    return call(q, k, v)
+
+
+def attend_backward(q, k, v, y, dy):
+    """(dq, dk, dv) of attend_forward at (q, k, v), whose output was y, for the output cotangent dy."""
+    _attend_ready()
+    out = jax.ShapeDtypeStruct(q.shape, jnp.float32)
+    call = jax.ffi.ffi_call(ATTEND_BACKWARD, (out, out, out), vmap_method="broadcast_all")
+    return call(q, k, v, y, dy)

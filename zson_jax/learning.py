@@ -36,6 +36,7 @@ class StaticConfig:
     rollout_steps: int = 20
     self_attention: bool = True
     matmul_dtype: str = "float32"  # the library default is the exact one; the command line defaults to bfloat16
+    attention: str = "xla"  # SSNet's self-attention: "xla" or the CPU "kernel" (models.layers.attend_kernel)
     max_grad_norm: float = 100.0
     updates_per_call: int = 10
 
@@ -46,7 +47,7 @@ class StaticConfig:
     @property
     def model_options(self) -> models.ModelOptions:
         return models.ModelOptions(num_rows=self.env.num_rows, self_attention=self.self_attention,
-                                   matmul_dtype=self.matmul_dtype)
+                                   matmul_dtype=self.matmul_dtype, attention=self.attention)
 
 
 @struct.dataclass

@@ -27,7 +27,36 @@ def static_config(cfg: TrainConfig, env_cfg: E.EnvConfig) -> Lr.StaticConfig:
     """The one translation of a TrainConfig into the trainer's static settings (train, evaluate, bench)."""
     return Lr.StaticConfig(env=env_cfg, model=cfg.model, num_envs=cfg.num_envs, rollout_steps=cfg.rollout_steps,
                            self_attention=cfg.self_attention, max_grad_norm=cfg.max_grad_norm,
-                           updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype)
+                           updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype,
+                           attention=attention_impl(cfg))
+
+
+AUTO_ATTENTION_KERNEL_FROM = 64  # environments: train_sps 0.8x of XLA's at 16, 1.3x at 64 (docs/performance.md)
+
+
+def attention_impl(cfg: TrainConfig) -> str:
+    """The self-attention's path. auto: the kernel for SSNet's self-attention on one CPU device from 64
+    environments on (at 16 XLA's is faster, docs/performance.md) where it builds, else XLA (GPUs; sharded runs,
+    where GSPMD cannot split a custom call's batch)."""
+    import jax
+
+    if cfg.attention == "kernel":
+        if sharded(cfg):
+            raise UserError("attention=kernel runs on one device: use attention=xla with devices or several processes")
+        if jax.default_backend() != "cpu":
+            raise UserError(f"attention=kernel runs on the CPU; this backend is {jax.default_backend()}")
+    if cfg.attention != "auto":
+        return cfg.attention
+    if cfg.model != "ssnet" or not cfg.self_attention or sharded(cfg) or jax.default_backend() != "cpu" or \
+            cfg.num_envs < AUTO_ATTENTION_KERNEL_FROM:
+        return "xla"
+    from zson_jax import kernels
+
+    reason = kernels.attend_unavailable_reason()
+    if reason:
+        kernels.warn_unavailable(reason, what="attention kernel")
+        return "xla"
+    return "kernel"
 
 
 def sharded(cfg: TrainConfig) -> bool:

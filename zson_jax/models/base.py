@@ -20,6 +20,7 @@ class ModelOptions:
     num_rows: int  # detection rows after unseen removal (97, 93, 101, ...)
     self_attention: bool = True  # SSNet's ablation switch; the other models take only True
     matmul_dtype: str = "float32"  # precision of the large products (models.layers.bf16_matmul)
+    attention: str = "xla"  # SSNet's self-attention: "xla" or "kernel" (models.layers.attend_kernel)
 
 
 class Policy(nn.Module):

@@ -122,6 +122,31 @@ def _attend_bwd(res, dy):
 
 attend.defvjp(_attend_fwd, _attend_bwd)
 
+ATTENTION_IMPLS = ("xla", "kernel")  # the formulation above, or the CPU kernel (csrc/attend.cc)
+
+
+@jax.custom_vjp
+def attend_kernel(q, k, v):
+    """`attend` through the CPU kernel: each environment's weights computed and used in L1, never stored;
+    the backward recomputes them. Equal to `attend` to float32 rounding (another order of the sums)."""
+    from zson_jax import kernels
+
+    return kernels.attend_forward(q, k, v)
+
+
+def _attend_kernel_fwd(q, k, v):
+    y = attend_kernel(q, k, v)
+    return y, (q, k, v, y)
+
+
+def _attend_kernel_bwd(res, dy):
+    from zson_jax import kernels
+
+    return kernels.attend_backward(*res, dy)
+
+
+attend_kernel.defvjp(_attend_kernel_fwd, _attend_kernel_bwd)
+
 
 class LSTMCell(nn.Module):
     """torch.nn.LSTMCell with one fused kernel over [x, h] (gate order i, f, g, o). Written out rather than

@@ -7,13 +7,14 @@ import jax.numpy as jnp
 
 from zson_jax.actions import NUM_ACTIONS
 from zson_jax.models.base import ModelOptions, Policy
-from zson_jax.models.layers import HIDDEN, LSTMCell, actor_critic, attend, lstm_flops
+from zson_jax.models.layers import HIDDEN, LSTMCell, actor_critic, attend, attend_kernel, lstm_flops
 
 
 class SSNet(Policy):
     self_attention: bool = True
     hidden: int = HIDDEN
     matmul_dtype: str = "float32"  # of the LSTM's product, 95% of the FLOPs (see bf16_matmul)
+    attention: str = "xla"  # layers.ATTENTION_IMPLS: the XLA formulation or the CPU kernel
 
     @nn.compact
     def __call__(self, carry, obs, prev_probs, ctx=None, prepared=None, train=False):
@@ -24,7 +25,7 @@ class SSNet(Policy):
             q = nn.Dense(5, use_bias=False, name="query")(obs)
             k = nn.Dense(5, use_bias=False, name="key")(obs)
             v = nn.Dense(5, use_bias=False, name="value")(obs)
-            x = attend(q, k, v)
+            x = attend_kernel(q, k, v) if self.attention == "kernel" else attend(q, k, v)
         else:
             x = obs
         x = jnp.concatenate([x.reshape(x.shape[0], -1), prev_probs], -1)
@@ -34,7 +35,7 @@ class SSNet(Policy):
 
 
 def build(opts: ModelOptions) -> SSNet:
-    return SSNet(self_attention=opts.self_attention, matmul_dtype=opts.matmul_dtype)
+    return SSNet(self_attention=opts.self_attention, matmul_dtype=opts.matmul_dtype, attention=opts.attention)
 
 
 def forward_flops(opts: ModelOptions) -> int:
