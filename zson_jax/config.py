@@ -49,7 +49,7 @@ class TrainConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # A short real run: about 4 minutes on 2 CPU cores (see README). 64 environments give 1.8x more updates
+    # A short real run: about 3.5 minutes on 2 CPU cores (see README). 64 environments give 1.8x more updates
     # per second than 128 (9,300 against 11,100 env steps/s), and learning speed is bound by updates here.
     "quick": {"num_envs": 64, "rollout_steps": 20, "total_episodes": 120_000, "lr": 1e-3,
               "eval_episodes_per_room": 100, "checkpoint_every": 100},
