@@ -83,7 +83,7 @@ def sweep_tables(res: Path) -> list[str]:
         for m in listing["members"]:
             if not (d / m["dir"] / "eval.json").exists():
                 continue
-            key = ", ".join(f"{k}={v}" for k, v in m["settings"].items() if k != "seed")
+            key = ", ".join(f"{k}={v}" for k, v in m["settings"].items() if k != "seed") or "(one setting)"
             groups.setdefault(key, []).append(json.loads((d / m["dir"] / "eval.json").read_text()))
         if not groups:
             continue
@@ -130,7 +130,7 @@ def recipe_tables(res: Path) -> list[str]:
             final = json.loads((d / m["dir"] / "eval_scenes=val.json").read_text())  # at the end of training
             evals.append((None, {g: final[g]["L>=1"] for g in ("unseen", "seen")}))
             secs = sum(json.loads(ln)["seconds"] for ln in (d / m["dir"] / "timing.jsonl").read_text().splitlines())
-            key = ", ".join(f"{k}={v}" for k, v in m["settings"].items() if k != "seed")
+            key = ", ".join(f"{k}={v}" for k, v in m["settings"].items() if k != "seed") or "(one setting)"
             groups.setdefault(key, []).append((m["settings"].get("seed"), evals, secs))
         if not groups:
             continue
@@ -161,6 +161,18 @@ def recipe_tables(res: Path) -> list[str]:
                          f"{mean(fin_s):.1f} / {mean(best_s):.1f} {per(fin_s)} | "
                          f"{statistics.mean(s for _, _, s in seeds) / 60:.1f} min |")
         lines.append("")
+        if len(groups) == 1:  # one setting: its unseen SR at every evaluation, seed by seed
+            [(key, seeds)] = groups.items()
+            at = [ep for ep, _ in seeds[0][1][:-1]]
+            lines += ["Unseen SR at each evaluation (episodes of seed " + str(seeds[0][0]) + "; the others within a few "
+                      "hundred):", "", "| seed | " + " | ".join(f"{ep:,}" for ep in at) + " | end |",
+                      "|---|" + "---|" * (len(at) + 1)]
+            for seed, e, _ in seeds:
+                lines.append(f"| {seed} | " + " | ".join(f"{v['unseen']['SR']:.1f}" for _, v in e) + " |")
+            lines.append("")
+        notes = d / "NOTES.md"  # what the study's author concluded, kept through regeneration
+        if notes.exists():
+            lines += [notes.read_text().strip(), ""]
     return lines
 
 
