@@ -90,6 +90,7 @@ def test_two_processes_killed_resumed_equal_two_devices(tmp_path):
     procs[1].send_signal(signal.SIGKILL)
     t0 = time.time()
     rc, _, err = finish(procs[:1], timeout=120)[0]
+    procs[1].communicate()  # reaped, its pipes closed
     assert not (d / "eval.json").exists(), "the run finished before a process could be killed"
     assert rc == 2 and time.time() - t0 < 60
     # the failed all-reduce (gloo sees the connection reset), or the watchdog if the collective just waits
