@@ -97,9 +97,7 @@ def observe(pose, target, det_offset, det_row, det_feat, obs_template):
     """(num_rows, 5) observation of one pose (vmap it; the batch reaches the kernel whole). The tables must
     not be vmapped over, and pose and target batched alike or one of them not at all (else the kernel says
     to use observe=xla)."""
-    reason = unavailable_reason()  # builds and registers it, if this is the first use
-    if reason:
-        raise RuntimeError(f"observation kernel unavailable: {reason}")
+    _ready(unavailable_reason, "observation kernel")  # builds and registers it, if this is the first use
     n = obs_template.shape[-2]
     shape = jnp.broadcast_shapes(pose.shape, target.shape) + (n, 5)
     call = jax.ffi.ffi_call(OBSERVE_TARGET, jax.ShapeDtypeStruct(shape, jnp.float32), vmap_method="expand_dims")
@@ -119,22 +117,22 @@ def attend_unavailable_reason() -> str | None:
     return None
 
 
-def _attend_ready():
-    reason = attend_unavailable_reason()
+def _ready(reason_of, what: str) -> None:
+    reason = reason_of()
     if reason:
-        raise RuntimeError(f"attention kernel unavailable: {reason}")
+        raise RuntimeError(f"{what} unavailable: {reason}")
 
 
 def attend_forward(q, k, v):
     """softmax(q k^T) v over (..., n, d) float32 arrays (every leading axis a batch of independent rows)."""
-    _attend_ready()
+    _ready(attend_unavailable_reason, "attention kernel")
     call = jax.ffi.ffi_call(ATTEND_FORWARD, jax.ShapeDtypeStruct(q.shape, jnp.float32), vmap_method="broadcast_all")
     return call(q, k, v)
 
 
 def attend_backward(q, k, v, y, dy):
     """(dq, dk, dv) of attend_forward at (q, k, v), whose output was y, for the output cotangent dy."""
-    _attend_ready()
+    _ready(attend_unavailable_reason, "attention kernel")
     out = jax.ShapeDtypeStruct(q.shape, jnp.float32)
     call = jax.ffi.ffi_call(ATTEND_BACKWARD, (out, out, out), vmap_method="broadcast_all")
     return call(q, k, v, y, dy)
