@@ -182,7 +182,12 @@ def check_same(config: dict):
 def barrier(name: str):
     from jax.experimental import multihost_utils
 
-    multihost_utils.sync_global_devices(name)
+    try:
+        multihost_utils.sync_global_devices(name)
+    except Exception as e:  # noqa: BLE001 - a peer that went away fails the barrier's all-gather
+        if not is_peer_failure(e):
+            raise
+        raise peer_failed(e) from None
 
 
 class Watchdog:
@@ -210,6 +215,16 @@ class Watchdog:
                       f"run stopped or cannot be reached (peer_timeout)", file=sys.stderr)
                 sys.stderr.flush()
                 os._exit(2)
+
+
+def is_peer_failure(e: Exception) -> bool:
+    """An error of a collective whose peer went away: XLA's runtime error, or gloo's (orbax's checkpoint sync
+    raises it as a ValueError)."""
+    import jax
+
+    text = str(e)
+    return isinstance(e, jax.errors.JaxRuntimeError) or any(
+        s in text for s in ("Gloo", "gloo", "Connection reset", "UNAVAILABLE", "DEADLINE_EXCEEDED"))
 
 
 def peer_failed(e: Exception) -> UserError:

@@ -206,12 +206,7 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
             active = np.array([mb.active for mb in members])
             t = time.perf_counter()
             new_runner, m = prog.chunk(runner, prog.hp, ex.env_params)
-            try:
-                m = D.host(m)
-            except jax.errors.JaxRuntimeError as e:  # of several processes: a peer went away mid-collective
-                if watchdog is None:
-                    raise
-                raise D.peer_failed(e)
+            m = D.host(m)
             dt = time.perf_counter() - t
             if watchdog:
                 watchdog.beat()
@@ -275,6 +270,11 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
         for i, mb in enumerate(members):
             if mb.failed is None and mb.ckpt.latest() != mb.host["updates"]:
                 mb.ckpt.save(mb.host["updates"], _member(runner, i) if vmapped else runner, mb.host)
+    except Exception as e:  # of several processes: a peer went away mid-collective (an update, a checkpoint's sync)
+        if watchdog is None or isinstance(e, UserError) or not D.is_peer_failure(e):
+            raise
+        watchdog.stop()
+        raise D.peer_failed(e) from None
     finally:
         signal.signal(signal.SIGINT, old_handler)
         for mf, tf in files:
