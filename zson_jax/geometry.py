@@ -51,7 +51,18 @@ def to_camera(points, cam, rotation_deg, horizon_deg):
     """World points (..., 3) -> camera coordinates (x right, y up, z forward)."""
     right, up, fwd = camera_axes(rotation_deg, horizon_deg)
     d = points - cam
-    return np.stack([(d * right).sum(-1), (d * up).sum(-1), (d * fwd).sum(-1)], -1)
+    return np.stack([_dot3(d, right), _dot3(d, up), _dot3(d, fwd)], -1)
+
+
+def _dot3(a, b):
+    """(a * b).sum(-1) over a last axis of 3, bit for bit (numpy sums 3 terms in order), without the slow
+    reduction over a tiny axis (the scene compile's hot spot)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def norm3(x):
+    """np.linalg.norm(x, axis=-1) over a last axis of 3, bit for bit."""
+    return np.sqrt(_dot3(x, x))
 
 
 def project(pc):
@@ -73,16 +84,25 @@ def box_samples(lo, hi):
 
 def segment_hits_box(a, b, lo, hi, eps=1e-9):
     """Whether segments a->b (..., 3) cross the open boxes (lo, hi) (..., 3), broadcast, slab method."""
-    d = b - a
-    d = np.where(np.abs(d) < eps, eps, d)
-    t1, t2 = (lo - a) / d, (hi - a) / d
-    tmin = np.minimum(t1, t2).max(-1)
-    tmax = np.maximum(t1, t2).min(-1)
+    tmin = tmax = None
+    for k in range(3):  # per axis rather than reductions over a last axis of 3 (several times faster)
+        ak = a[..., k]
+        d = b[..., k] - ak
+        d = np.where(np.abs(d) < eps, eps, d)
+        t1, t2 = (lo[..., k] - ak) / d, (hi[..., k] - ak) / d
+        lo_t, hi_t = np.minimum(t1, t2), np.maximum(t1, t2)
+        tmin = lo_t if tmin is None else np.maximum(tmin, lo_t)
+        tmax = hi_t if tmax is None else np.minimum(tmax, hi_t)
     return (tmax > np.maximum(tmin, 0.0)) & (tmin < 1.0)
 
 
 def inside(p, lo, hi, margin=0.0):
-    return np.all((p > lo - margin) & (p < hi + margin), axis=-1)
+    out = None
+    for k in range(3):
+        pk = p[..., k]
+        ok = (pk > lo[..., k] - margin) & (pk < hi[..., k] + margin)
+        out = ok if out is None else out & ok
+    return out
 
 
 BOX_CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], float)

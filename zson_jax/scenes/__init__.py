@@ -201,12 +201,11 @@ class SceneGeometry:
         cam = np.stack([positions[:, 0], np.full(P, geo.EYE_HEIGHT), positions[:, 1]], -1)
         q = self.samples.reshape(-1, 3)
         obj_of = np.repeat(np.arange(O), S)
-        dist = np.linalg.norm(q[None] - cam[:, None], axis=-1)  # (P, M)
+        dist = geo.norm3(q[None] - cam[:, None])  # (P, M)
         cand = (dist <= geo.VISIBILITY_DISTANCE) & ~self.hidden[obj_of][None]
         cam_in = geo.inside(cam[:, None], self.lo[None], self.hi[None])  # (P, O)
         # Segments are at most 1.5 m long, so only boxes that near the camera can cut them.
-        box_dist = np.linalg.norm(np.maximum(np.maximum(self.lo[None] - cam[:, None], cam[:, None] - self.hi[None]),
-                                             0), axis=-1)
+        box_dist = geo.norm3(np.maximum(np.maximum(self.lo[None] - cam[:, None], cam[:, None] - self.hi[None]), 0))
         near_occ = (box_dist <= geo.VISIBILITY_DISTANCE) & ~cam_in
         shrink = 0.005  # touching boxes (a mug on a shelf) must not occlude each other at the contact
         lo_s, hi_s = self.lo + shrink, self.hi - shrink
