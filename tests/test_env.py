@@ -107,8 +107,8 @@ def reference_rewards(p, cos_rows, actions, start_state, partial=True, scale=1.0
 
 @pytest.mark.parametrize("partial,scale", [(True, 1.0), (True, 0.1), (False, 1.0)])
 def test_reward_algorithm_1(tiny, partial, scale):
-    cfg = E.EnvConfig(num_rows=101, partial_reward=partial)
-    p = params_for(tiny, "normal", partial_reward_scale=scale)
+    cfg = E.EnvConfig(num_rows=101)
+    p = params_for(tiny, "normal", partial_reward_scale=scale).replace(partial_reward=jnp.asarray(partial))
     cos_rows = np.asarray(p.cos)
     # target Mug, behind the start: turn to +x (Toaster in view), step (Microwave in reach too), turn to -x
     # (the Mug comes into view on the 3rd left turn), step to it, Done.

@@ -182,10 +182,10 @@ def test_hierarchical_reward_on_scripted_trajectories(kitchen):
             assert float(r) == pytest.approx(E.STEP_PENALTY)
     assert checked >= 2  # the walk did meet parents (and more than one)
     # partial_reward=false: only the step penalty
-    off_cfg = Lr.model_env(E.EnvConfig(num_rows=len(split.rows), partial_reward=False), models.get("mjolnir"))
+    p_off = p.replace(partial_reward=jnp.asarray(False))
     fresh_state = E.start_state(p, s, slot, (start - off) // 16, (start - off) // 2 % 8, 30)
     for a in range(5):
-        _, r, *_ = E.transition(off_cfg, p, fresh_state, a)
+        _, r, *_ = E.transition(cfg, p_off, fresh_state, a)
         assert float(r) == pytest.approx(E.STEP_PENALTY)
     assert int(E.start_state(p, s, slot, 0, 0, 30).rewarded) == 0
 

@@ -40,7 +40,7 @@ def test_sigkilled_2x2_sweep_resumes_to_the_uninterrupted_files_and_equals_runs_
     assert_user_error(call("zson_jax.sweep", *ARGS, f"out_dir={out}"), "already holds a sweep")
 
 
-def test_ablation_sweep_runs_four_programs_of_three_seeds(tmp_path):
+def test_ablation_sweep_runs_two_programs_of_six_members(tmp_path):
     out = tmp_path / "abl"
     args = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "eval_episodes_per_room=1",
             "matmul_dtype=float32", "self_attention=true,false", "partial_reward=true,false", "seed=0,1,2",
@@ -56,8 +56,13 @@ def test_ablation_sweep_runs_four_programs_of_three_seeds(tmp_path):
         assert len((p / "metrics.jsonl").read_text().splitlines()) > n
         assert json.loads((p / "config.json").read_text())["total_episodes"] == 16
     listing = json.loads((out / "sweep.json").read_text())
-    assert len(listing["members"]) == 12 and [len(p["members"]) for p in listing["programs"]] == [3, 3, 3, 3]
-    assert "4 program(s)" in r.stdout
+    # partial_reward is traced: the four settings make two programs (self-attention on / off) of six members
+    assert len(listing["members"]) == 12 and [len(p["members"]) for p in listing["programs"]] == [6, 6]
+    assert "2 program(s)" in r.stdout
+    # the traced flag reaches its member: the same seed with and without the partial reward trains differently
+    for sa in ("true", "false"):
+        on, off = (out / f"self_attention={sa},partial_reward={pr},seed=0" / "metrics.jsonl" for pr in ("true", "false"))
+        assert on.read_text() != off.read_text(), sa
     for m in listing["members"]:
         d = out / m["dir"]
         cfg = json.loads((d / "config.json").read_text())

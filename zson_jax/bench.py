@@ -100,8 +100,7 @@ def main(argv) -> int:
     flops_per_step = (3 + 2 / cfg.rollout_steps) * ex.spec.flops(ex.static.model_options)
     # The evaluator as training and `evaluate` use it (compiled once per model and shape), on the test list.
     episodes = {k: jnp.asarray(v) for k, v in ex.episodes(cfg.eval_episodes_per_room, 0).items()}
-    evaluator = EV.make_evaluator(cfg.model, ex.static.model_options, dataclasses.replace(ex.env_cfg,
-                                                                                        partial_reward=True))
+    evaluator = EV.make_evaluator(cfg.model, ex.static.model_options, ex.env_cfg)
     t0 = time.perf_counter()
     eval_compiled = evaluator.lower(runner.params, ep, episodes, jax.random.key(0)).compile()
     eval_compile = time.perf_counter() - t0

@@ -44,7 +44,6 @@ class EnvConfig:
 
     num_rows: int  # detection rows after unseen removal (97, 93, 101, ...)
     max_steps: int = 30  # training episode limit
-    partial_reward: bool = True
     observe: str = "auto"  # "kernel" (CPU, kernels.py), "xla", or "auto": the kernel where it is available
     observation: Callable | None = None  # (cfg, params, pose, target) -> what the agent sees (one environment)
     partial: Callable | None = None  # (params, state, next_pose) -> (gain, reward if gain, state after a gain)
@@ -69,6 +68,7 @@ class EnvParams:
     num_rooms: jax.Array  # () how many
     slot_ok: jax.Array  # (S, 6) bool: slot is a seen target whose success is reachable
     partial_reward_scale: jax.Array  # () float, traced so that sweeps can vary it
+    partial_reward: jax.Array  # () bool, traced: the ablation without the partial reward shares the program
     extra: dict = struct.field(default_factory=dict)  # per-split tables of one model (ModelSpec.tables)
 
 
@@ -86,7 +86,7 @@ class EnvState:
 
 
 def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_path=None, train=True,
-                tables=None, package=None) -> EnvParams:
+                tables=None, package=None, partial_reward=True) -> EnvParams:
     """Device arrays for a split. `train=False` gives the same params with the slot mask of the test scenes.
     `tables(bank, split, glove_path, package)`: a model's own per-split arrays (ModelSpec.tables), kept in
     `extra`; `package`: the scene file the bank was compiled from (None: the packaged one)."""
@@ -138,6 +138,7 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
                                   .astype(np.int32)),
                      num_rooms=dev(np.int32((counts > 0).sum())),
                      partial_reward_scale=jnp.asarray(partial_reward_scale, jnp.float32),
+                     partial_reward=jnp.asarray(partial_reward, bool),
                      extra=jax.tree.map(jnp.asarray, tables(bank, split, glove_path, package)) if tables else {})
 
 
@@ -279,7 +280,7 @@ def transition(cfg: EnvConfig, params: EnvParams, state: EnvState, action):
     is_done = action == DONE
     success = is_done & target_visible(params, state.pose, state.target)
     gain, value, after = (cfg.partial or semantic_reward)(params, state, nxt)
-    gain = gain & cfg.partial_reward
+    gain = gain & params.partial_reward
     reward = jnp.where(is_done, jnp.where(success, SUCCESS_REWARD, 0.0), jnp.where(gain, value, STEP_PENALTY))
     t = state.t + 1
     new = jax.tree.map(lambda a, b: jnp.where(gain, a, b), after, state).replace(pose=nxt, t=t)

@@ -184,9 +184,7 @@ def table(rows: dict, split_name: str, paper=("Random", "SSNet")) -> str:
 
 def evaluate(params, model: str, opts: models.ModelOptions, env_cfg, env_params, episodes, seed=0, trace=False):
     """Per-episode success and length (numpy); with `trace`, also {"pose", "action", "reward"}: (T, n) each."""
-    if not trace:  # the evaluator ignores rewards, and Random the model options: one compiled evaluator serves all
-        env_cfg = dataclasses.replace(env_cfg, partial_reward=True)
-    if not models.get(model).trainable:
+    if not models.get(model).trainable:  # Random ignores the model options: one compiled evaluator serves all
         opts = models.ModelOptions(num_rows=opts.num_rows)
     fn = make_evaluator(model, opts, env_cfg, trace)
     ep = {k: jnp.asarray(v) for k, v in episodes.items()}

@@ -60,11 +60,14 @@ class HParams:
     gamma: jax.Array
     gae_tau: jax.Array
     partial_reward_scale: jax.Array
+    partial_reward: jax.Array  # () bool
 
     @classmethod
-    def make(cls, lr=7e-4, entropy_coef=0.01, value_coef=0.5, gamma=0.99, gae_tau=1.0, partial_reward_scale=1.0):
+    def make(cls, lr=7e-4, entropy_coef=0.01, value_coef=0.5, gamma=0.99, gae_tau=1.0, partial_reward_scale=1.0,
+             partial_reward=True):
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-        return cls(f(lr), f(entropy_coef), f(value_coef), f(gamma), f(gae_tau), f(partial_reward_scale))
+        return cls(f(lr), f(entropy_coef), f(value_coef), f(gamma), f(gae_tau), f(partial_reward_scale),
+                   jnp.asarray(partial_reward, bool))
 
 
 @struct.dataclass
@@ -147,7 +150,7 @@ def make_train(static: StaticConfig):
                       updates=jnp.zeros((), jnp.int32))
 
     def update(runner: Runner, hp: HParams, env_params: E.EnvParams):
-        env_params = env_params.replace(partial_reward_scale=hp.partial_reward_scale)
+        env_params = env_params.replace(partial_reward_scale=hp.partial_reward_scale, partial_reward=hp.partial_reward)
         sg = jax.lax.stop_gradient
 
         def rollout_loss(params):

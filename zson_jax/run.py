@@ -65,7 +65,8 @@ def sharded(cfg: TrainConfig) -> bool:
 
 
 def hparams(cfg: TrainConfig) -> Lr.HParams:
-    return Lr.HParams.make(cfg.lr, cfg.entropy_coef, cfg.value_coef, cfg.gamma, cfg.gae_tau, cfg.partial_reward_scale)
+    return Lr.HParams.make(cfg.lr, cfg.entropy_coef, cfg.value_coef, cfg.gamma, cfg.gae_tau, cfg.partial_reward_scale,
+                           cfg.partial_reward)
 
 
 class Experiment:
@@ -79,15 +80,16 @@ class Experiment:
         self.bank, self.info = bank_info or load_bank(cfg.bank or None)
         # A sharded run builds observations with XLA: GSPMD cannot split the kernel's batch and would gather it.
         observe = "xla" if cfg.observe == "auto" and sharded(cfg) else cfg.observe
-        self.env_cfg = E.EnvConfig(num_rows=len(self.split.rows), partial_reward=cfg.partial_reward, observe=observe)
+        self.env_cfg = E.EnvConfig(num_rows=len(self.split.rows), observe=observe)
         # params_cache: experiments built one after another (a sweep's programs) share the arrays of a split;
-        # partial_reward_scale is traced (HParams), so the arrays' own copy of it is never read in training.
+        # partial_reward(_scale) is traced (HParams), so the arrays' own copy of it is never read in training.
         key = (self.split.name, tuple(self.split.unseen), cfg.glove, self.spec.tables, cfg.partial_reward_scale,
-               self.info.get("package"))
+               cfg.partial_reward, self.info.get("package"))
         cache = {} if params_cache is None else params_cache
         if key not in cache:
             cache[key] = E.make_params(self.bank, self.split, cfg.partial_reward_scale, cfg.glove or None,
-                                       tables=self.spec.tables, package=self.info.get("package"))
+                                       tables=self.spec.tables, package=self.info.get("package"),
+                                       partial_reward=cfg.partial_reward)
         self.env_params = cache[key]
         self.static = static_config(cfg, self.env_cfg)
         self.hp = hparams(cfg)

@@ -4,7 +4,7 @@ Every key of `python -m zson_jax.train` takes a comma list; the sweep is the cro
 run directory per member, `DIR/<key=value,...>/` (the keys given more than one value), holding the files of a
 single run, and `DIR/sweep.json` listing them. Members that differ only in traced settings (seed and the
 hyperparameters of `learning.HParams`) are vmapped in one compiled program; members that differ in anything
-else (num_envs, rollout_steps, model, split, self_attention, partial_reward, matmul_dtype, total_episodes, ...)
+else (num_envs, rollout_steps, model, split, self_attention, matmul_dtype, total_episodes, ...)
 form separate programs, run one after another. A split that is itself a list of classes is written with `;`
 between the members' splits when there are several: `split="Toaster,Laptop;Pillow,CD"`.
 
@@ -31,7 +31,7 @@ from zson_jax import evaluation as EV  # noqa: E402
 from zson_jax.config import TrainConfig, key_values, parse_overrides, to_dict  # noqa: E402
 from zson_jax.vocab import SPLITS  # noqa: E402
 
-TRACED = ("seed", "lr", "entropy_coef", "value_coef", "gamma", "gae_tau", "partial_reward_scale")
+TRACED = ("seed", "lr", "entropy_coef", "value_coef", "gamma", "gae_tau", "partial_reward_scale", "partial_reward")
 SINGLE = ("out_dir", "resume")  # keys of the sweep itself: one value
 NOT_PROGRAM = set(TRACED) | set(SINGLE) | {"preset"}  # keys that do not separate programs
 ASSUMED_EPISODE_STEPS = 20  # for the wall-time estimate: training episodes run 6-25 steps in the records
@@ -121,7 +121,7 @@ def describe(group: list[Member]) -> str:
     fixed = f"model={c.model} split={c.split} num_envs={c.num_envs} rollout_steps={c.rollout_steps}"
     if c.model == "ssnet":
         fixed += f" self_attention={str(c.self_attention).lower()}"
-    fixed += f" partial_reward={str(c.partial_reward).lower()} matmul_dtype={c.matmul_dtype}"
+    fixed += f" matmul_dtype={c.matmul_dtype}"
     return f"{fixed}, {len(group)} member(s) vmapped: " + "; ".join(mb.name for mb in group)
 
 
