@@ -10,7 +10,6 @@ actions are sampled from the policy, as in the paper.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from functools import lru_cache
 from pathlib import Path
