@@ -18,6 +18,8 @@ target (L = 1) are kept, as in the released code.
 from __future__ import annotations
 
 import dataclasses
+import os
+from collections import OrderedDict
 from typing import Callable
 
 import jax
@@ -85,11 +87,39 @@ class EnvState:
     rewarded: jax.Array  # uint32 bitmask of the target's parent classes already rewarded (hierarchical reward)
 
 
+_PARAMS: OrderedDict = OrderedDict()  # the last few (bank, split, ...) arrays of this process, most recent last
+_PARAMS_KEEP = 4
+
+
 def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_path=None, train=True,
                 tables=None, package=None, partial_reward=True) -> EnvParams:
     """Device arrays for a split. `train=False` gives the same params with the slot mask of the test scenes.
     `tables(bank, split, glove_path, package)`: a model's own per-split arrays (ModelSpec.tables), kept in
-    `extra`; `package`: the scene file the bank was compiled from (None: the packaged one)."""
+    `extra`; `package`: the scene file the bank was compiled from (None: the packaged one). The arrays of the
+    last few calls are kept (about a second each to build): the experiments of a sweep or of the tests share them."""
+    key = (id(bank), split.name, tuple(split.rows), tuple(split.seen), _file_key(glove_path), train, tables,
+           _file_key(package))
+    hit = _PARAMS.get(key)
+    if hit is None or hit[0] is not bank:  # the bank itself is kept in the entry, so its id is not reused
+        hit = _PARAMS[key] = (bank, _build_params(bank, split, glove_path, train, tables, package))
+        while len(_PARAMS) > _PARAMS_KEEP:
+            _PARAMS.popitem(last=False)
+    _PARAMS.move_to_end(key)
+    return hit[1].replace(partial_reward_scale=jnp.asarray(partial_reward_scale, jnp.float32),
+                          partial_reward=jnp.asarray(partial_reward, bool))
+
+
+def _file_key(path):
+    if path is None:
+        return None
+    try:
+        st = os.stat(path)
+    except OSError:
+        return str(path)
+    return str(path), st.st_mtime_ns, st.st_size
+
+
+def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, package) -> EnvParams:
     cos = cosine_matrix(glove_path)[list(split.rows)]
     row_of_vocab = -np.ones(102, np.int32)
     row_of_vocab[list(split.rows)] = np.arange(len(split.rows))
@@ -137,8 +167,7 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
                      room_ids=dev(np.pad(np.flatnonzero(counts), (0, len(ROOM_TYPES) - int((counts > 0).sum())))
                                   .astype(np.int32)),
                      num_rooms=dev(np.int32((counts > 0).sum())),
-                     partial_reward_scale=jnp.asarray(partial_reward_scale, jnp.float32),
-                     partial_reward=jnp.asarray(partial_reward, bool),
+                     partial_reward_scale=jnp.asarray(1.0, jnp.float32), partial_reward=jnp.asarray(True),
                      extra=jax.tree.map(jnp.asarray, tables(bank, split, glove_path, package)) if tables else {})
 
 

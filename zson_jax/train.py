@@ -12,12 +12,15 @@ import os
 import sys
 from pathlib import Path
 
+from zson_jax import distributed as D  # no jax: a supervising process never imports it
 from zson_jax.errors import EARLY_INTERRUPT, UserError, cli, exit_on_sigint
 
 if __name__ == "__main__":  # `python -m zson_jax.train`: a Ctrl-C during the imports below exits cleanly too
     exit_on_sigint(EARLY_INTERRUPT)
+    # A process of a group supervises its worker before the heavy imports (one interpreter with jax per process).
+    if (_supervised := cli(lambda argv: D.supervise("zson_jax.train", argv))()) is not None:
+        sys.exit(_supervised)
 
-from zson_jax import distributed as D  # noqa: E402
 from zson_jax import evaluation as EV  # noqa: E402
 from zson_jax.config import TrainConfig, parse_overrides, to_dict  # noqa: E402
 from zson_jax.loop import check_memory, compile_program, train  # noqa: E402

@@ -352,6 +352,7 @@ def build_bank(raw: dict[str, RawScene], scenes=None):
 
 
 _FIELDS = [f for f in SceneBank.__dataclass_fields__]
+_LOADED: dict[tuple, tuple] = {}  # (package, cache file and its stat) -> (bank, info): one read per process
 
 
 def load_bank(package: str | Path | None = None, use_cache: bool = True, verbose: bool = False):
@@ -362,20 +363,40 @@ def load_bank(package: str | Path | None = None, use_cache: bool = True, verbose
         raise UserError(f"missing scene file {package}")
     key = cache_key(package)
     path = cache_dir() / f"bank-{key}.npz"
-    if use_cache:
+    if not use_cache:
+        return _compile_and_cache(package, key, None, verbose)
+    memo = _LOADED.get(_memo_key(package, path))
+    if memo is not None:  # a process that builds several experiments (a sweep, the tests) reads the file once
+        return memo[0], dict(memo[1], package=str(package))
+    bank, info = _load_or_compile(package, key, path, verbose)
+    for f in _FIELDS:
+        getattr(bank, f).flags.writeable = False  # shared by every experiment of the process: read-only
+    if (mk := _memo_key(package, path)) is not None:
+        _LOADED[mk] = (bank, info)
+    return bank, dict(info)
+
+
+def _memo_key(package: Path, path: Path):
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return str(package.resolve()), str(path), st.st_mtime_ns, st.st_size
+
+
+def _load_or_compile(package: Path, key: str, path: Path, verbose: bool):
+    cached = _read_cache(path)
+    if cached is not None:
+        return cached[0], dict(cached[1], package=str(package))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "w") as lock:
+        import fcntl
+
+        fcntl.flock(lock, fcntl.LOCK_EX)  # processes starting together compile once; the others wait and read
         cached = _read_cache(path)
         if cached is not None:
             return cached[0], dict(cached[1], package=str(package))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path.with_name(path.name + ".lock"), "w") as lock:
-            import fcntl
-
-            fcntl.flock(lock, fcntl.LOCK_EX)  # processes starting together compile once; the others wait and read
-            cached = _read_cache(path)
-            if cached is not None:
-                return cached[0], dict(cached[1], package=str(package))
-            return _compile_and_cache(package, key, path, verbose)
-    return _compile_and_cache(package, key, None, verbose)
+        return _compile_and_cache(package, key, path, verbose)
 
 
 def _read_cache(path: Path):
