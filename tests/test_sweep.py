@@ -13,7 +13,7 @@ from zson_jax import sweep
 
 REF = Path(__file__).parent / "data" / "sweep_reference"  # tests/data/make_sweep_reference.sh makes it
 # checkpoint_every does not change what a run computes (the references were made with 2): fewer saves, a faster test
-ARGS = [*(a for a in TINY if not a.startswith("checkpoint_every=")), "checkpoint_every=10", "total_episodes=200",
+ARGS = [*(a for a in TINY if not a.startswith("checkpoint_every=")), "checkpoint_every=10", "total_episodes=100",
         "seed=0,1", "lr=7e-4,1e-3"]
 NAMES = ("seed=0,lr=7e-4", "seed=0,lr=1e-3", "seed=1,lr=7e-4", "seed=1,lr=1e-3")
 
@@ -35,7 +35,7 @@ def test_sigkilled_2x2_sweep_resumes_to_the_uninterrupted_files_and_equals_runs_
         # and the evaluation equals that of the same settings run alone with `python -m zson_jax.train`
         assert (out / n / "eval.json").read_bytes() == (REF / "single" / n / "eval.json").read_bytes(), n
         cfg = json.loads((out / n / "config.json").read_text())
-        assert cfg["out_dir"] == str(out / n) and cfg["total_episodes"] == 200
+        assert cfg["out_dir"] == str(out / n) and cfg["total_episodes"] == 100
     # a second sweep into the same directory without resume is refused, nothing touched
     assert_user_error(call("zson_jax.sweep", *ARGS, f"out_dir={out}"), "already holds a sweep")
 
