@@ -18,6 +18,20 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 from zson_jax.ithor import RawScene, SceneObject
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "heavy(seconds): a long test (rough seconds on 2 cores), scheduled first")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Longest first: with two xdist workers the long tests overlap each other instead of one of them ending the
+    run alone on one core while the other idles (docs/performance.md, "The test suite")."""
+    def weight(item):
+        m = item.get_closest_marker("heavy")
+        return -m.args[0] if m else 0
+
+    items.sort(key=weight)
+
+
 def obj(oid, otype, lo, hi, openable=False, is_open=False, parents=()):
     lo, hi = np.array(lo, float), np.array(hi, float)
     c = (lo + hi) / 2

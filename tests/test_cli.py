@@ -150,6 +150,7 @@ def test_random_model_evaluates_without_a_run(tmp_path):
     assert len(eps["scene"]) == 40 and not (out / "eval.json").exists()
 
 
+@pytest.mark.heavy(23)
 def test_reproducible_and_guarded_out_dir(tmp_path):
     # The reference was recorded before the attention kernel, with XLA's attention (what attention=xla keeps, and
     # what a run whose config.json lacks the key resumes and evaluates with).
@@ -193,6 +194,7 @@ def test_reproducible_and_guarded_out_dir(tmp_path):
     assert read_run(a) == read_run(Path(f"{b}_90"))
 
 
+@pytest.mark.heavy(25)
 def test_baseline_model_trains_and_evaluates_from_the_command_line(tmp_path):
     d = tmp_path / "mj"
     r = run("zson_jax.train", *TINY, "model=mjolnir", "total_episodes=30", f"out_dir={d}")
@@ -205,6 +207,7 @@ def test_baseline_model_trains_and_evaluates_from_the_command_line(tmp_path):
     assert json.loads((d / "eval_seed=1.json").read_text())["model"] == "mjolnir"
 
 
+@pytest.mark.heavy(22)
 def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     # checkpoints every 20 updates (TINY's 2 make 65 saves, most of the test's time)
     args = [*(a for a in TINY if not a.startswith("checkpoint_every=")), "checkpoint_every=20", "total_episodes=400"]
@@ -227,6 +230,7 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     assert read_run(killed) == read_run(ref)
 
 
+@pytest.mark.heavy(23)
 def test_resume_on_a_new_directory_with_evaluations_and_changed_run_independent_keys(tmp_path):
     """resume=true on a directory that holds nothing starts a run (`make train` passes it); a run stopped at
     200 episodes and resumed to 400 with another checkpoint_every gives the uninterrupted run, its evaluations
@@ -273,6 +277,7 @@ def test_nan_in_training_stops_with_last_good_checkpoint(tmp_path):
     assert [json.loads(m)["update"] for m in metrics][-1:] == ([int(kept)] if int(kept) else [])
 
 
+@pytest.mark.heavy(15)
 def test_bench_prints_one_json_line():
     r = run("zson_jax.bench", "num_envs=8", "rollout_steps=4", "updates_per_call=2", "env_steps_per_call=10",
             "repeats=1", "matmul_size=256", "eval_episodes_per_room=2")

@@ -12,6 +12,7 @@ import sys
 import textwrap
 import time
 
+import pytest
 from test_cli import TINY, read_run
 
 CLI_SCRIPT = textwrap.dedent("""
@@ -65,6 +66,7 @@ def one_error_line(err: str) -> str:
     return lines[0]
 
 
+@pytest.mark.heavy(90)
 def test_two_processes_killed_resumed_equal_two_devices(tmp_path):
     """Two processes, one killed mid-run (the other ends with one error line) and both resumed (restored into the
     sharded layout), equal one process on two forced host devices run straight to 100 episodes, bit for bit; that
@@ -106,6 +108,7 @@ def test_two_processes_killed_resumed_equal_two_devices(tmp_path):
     assert sorted(p.name for p in d.iterdir()) == sorted(p.name for p in ref.iterdir())
 
 
+@pytest.mark.heavy(15)
 def test_unreachable_coordinator_and_mismatched_settings(tmp_path):
     # Process 1 without a coordinator, and process 0 alone (it hosts the coordinator; its peer never comes),
     # side by side, and two processes given different settings.

@@ -97,6 +97,7 @@ def test_step_is_the_same_with_either_path(params):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.heavy(15)
 def test_training_is_bit_identical_with_either_path(params):
     ep = params["14_8"]
     out = []

@@ -18,6 +18,7 @@ ARGS = [*(a for a in TINY if not a.startswith("checkpoint_every=")), "checkpoint
 NAMES = ("seed=0,lr=7e-4", "seed=0,lr=1e-3", "seed=1,lr=7e-4", "seed=1,lr=1e-3")
 
 
+@pytest.mark.heavy(45)
 def test_sigkilled_2x2_sweep_resumes_to_the_uninterrupted_files_and_equals_runs_alone(tmp_path):
     out = tmp_path / "sw"
     p = subprocess.Popen([sys.executable, "-m", "zson_jax.sweep", *ARGS, f"out_dir={out}"],
@@ -40,6 +41,7 @@ def test_sigkilled_2x2_sweep_resumes_to_the_uninterrupted_files_and_equals_runs_
     assert_user_error(call("zson_jax.sweep", *ARGS, f"out_dir={out}"), "already holds a sweep")
 
 
+@pytest.mark.heavy(55)
 def test_ablation_sweep_runs_two_programs_of_six_members(tmp_path):
     out = tmp_path / "abl"
     args = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "eval_episodes_per_room=1",

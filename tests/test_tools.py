@@ -10,6 +10,7 @@ from PIL import Image
 from test_cli import TINY, assert_user_error, call
 
 
+@pytest.mark.heavy(35)
 def test_plots_and_pictures_of_a_tiny_run(tmp_path):
     """One test, so that the run is trained once on one worker: a 100-episode run with evaluations during
     training, and a two-seed sweep of 30 episodes; then the checks of the plots and the episode pictures."""
