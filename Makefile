@@ -7,10 +7,11 @@ PY := $(VENV)/bin/python
 
 setup: $(VENV)/.installed
 
+# --no-compile: Python byte-compiles what it imports on first use, not every installed file up front.
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e ".[test]"
+	$(PY) -m pip install -q --no-compile -e ".[test]"
 	touch $@
 
 # Two workers: the suite is mostly single-threaded compiles and subprocesses (--dist loadgroup measured 501 s

@@ -34,8 +34,10 @@ CLI_SCRIPT = textwrap.dedent("""
         return (d / "metrics.jsonl").read_text(), (d / "eval.json").read_text()
     res = {}
     res["straight"] = call(*TINY, "devices=2", "total_episodes=100", f"out_dir={out / 'a'}")[0]
-    res["one_device"] = call(*TINY, "total_episodes=100", f"out_dir={out / 'c'}")[0]
-    res["differs_from_one_device"] = read(out / "a")[0] != read(out / "c")[0]
+    # 20 episodes suffice: the one-device program's metrics part from the sharded run's within them
+    res["one_device"] = call(*TINY, "total_episodes=20", f"out_dir={out / 'c'}")[0]
+    one = read(out / "c")[0].splitlines()
+    res["differs_from_one_device"] = one != read(out / "a")[0].splitlines()[:len(one)]
     res["devices=3"] = call(*TINY, "devices=3", f"out_dir={out / 'd'}")
     res["num_envs=5"] = call(*TINY, "devices=2", "num_envs=5", f"out_dir={out / 'e'}")
     print("RESULT " + json.dumps(res))

@@ -310,12 +310,33 @@ def cache_dir() -> Path:
     return Path(base)
 
 
+PARALLEL_FROM = 16  # scenes: fewer compile faster in this process than the worker processes start
+
+
+def _compile_scenes(scenes: list[RawScene]) -> list[dict]:
+    """compile_scene over the scenes, in worker processes (one per core, at most 8) when there are enough of
+    them; the same arrays either way (each scene is compiled alone)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    workers = min(cores, 8, len(scenes) // (PARALLEL_FROM // 2))
+    if len(scenes) < PARALLEL_FROM or workers < 2:
+        return [compile_scene(s) for s in scenes]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawn, not fork: the caller may hold XLA's threads, which a forked child must not inherit
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return list(pool.map(compile_scene, scenes, chunksize=-(-len(scenes) // (2 * workers))))
+
+
 def build_bank(raw: dict[str, RawScene], scenes=None):
     """Compile the scenes (default: all of `raw`, in its order) and pack them into one SceneBank (numpy) and a
     JSON-able info dict."""
     t0 = time.perf_counter()
     scenes = list(raw) if scenes is None else list(scenes)
-    comp = [compile_scene(raw[s]) for s in scenes]
+    comp = _compile_scenes([raw[s] for s in scenes])
     K = max(int(c["seen"].sum(1).max()) for c in comp)
     offsets = np.cumsum([0] + [len(c["next_pose"]) for c in comp])
     N = int(offsets[-1])
