@@ -7,11 +7,12 @@ PY := $(VENV)/bin/python
 
 setup: $(VENV)/.installed
 
-# --no-compile: Python byte-compiles what it imports on first use, not every installed file up front.
+# Byte-compiled at install (pip's default), not left to first use: PYTHONDONTWRITEBYTECODE is set on the CI
+# machines, so files imported uncompiled would be compiled again by every process.
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q --no-compile -e ".[test]"
+	$(PY) -m pip install -q -e ".[test]"
 	touch $@
 
 # Two workers: the suite is mostly single-threaded compiles and subprocesses (--dist loadgroup measured 501 s
