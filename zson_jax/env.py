@@ -96,7 +96,7 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
     """Device arrays for a split. `train=False` gives the same params with the slot mask of the test scenes.
     `tables(bank, split, glove_path, package)`: a model's own per-split arrays (ModelSpec.tables), kept in
     `extra`; `package`: the scene file the bank was compiled from (None: the packaged one). The arrays of the
-    last few calls are kept (about a second each to build): the experiments of a sweep or of the tests share them."""
+    last few calls are kept (slow to build): the experiments of a sweep or of the tests share them."""
     key = (id(bank), split.name, tuple(split.rows), tuple(split.seen), _file_key(glove_path), train, tables,
            _file_key(package))
     hit = _PARAMS.get(key)

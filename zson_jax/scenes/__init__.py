@@ -394,6 +394,8 @@ def load_bank(package: str | Path | None = None, use_cache: bool = True, verbose
         getattr(bank, f).flags.writeable = False  # shared by every experiment of the process: read-only
     if (mk := _memo_key(package, path)) is not None:
         _LOADED[mk] = (bank, info)
+        while len(_LOADED) > 4:  # a process that reads many scene files keeps the last few
+            _LOADED.pop(next(iter(_LOADED)))
     return bank, dict(info)
 
 
