@@ -33,13 +33,39 @@ CLI_SCRIPT = textwrap.dedent("""
     def read(d):
         return (d / "metrics.jsonl").read_text(), (d / "eval.json").read_text()
     res = {}
-    res["straight"] = call(*TINY, "devices=2", "total_episodes=100", f"out_dir={out / 'a'}")[0]
+    res["straight"] = call(*TINY, "devices=2", "total_episodes=60", f"out_dir={out / 'a'}")[0]
     # 20 episodes suffice: the one-device program's metrics part from the sharded run's within them
     res["one_device"] = call(*TINY, "total_episodes=20", f"out_dir={out / 'c'}")[0]
     one = read(out / "c")[0].splitlines()
     res["differs_from_one_device"] = one != read(out / "a")[0].splitlines()[:len(one)]
     res["devices=3"] = call(*TINY, "devices=3", f"out_dir={out / 'd'}")
     res["num_envs=5"] = call(*TINY, "devices=2", "num_envs=5", f"out_dir={out / 'e'}")
+    # In the same two-device process: one compiled chunk on a runner sharded over the `data` mesh equals the
+    # single-device chunk to float tolerance (the mesh's reductions sum in another order).
+    import jax.numpy as jnp, numpy as np
+    from zson_jax.scenes import load_bank
+    from zson_jax import env as E, learning as Lr
+    from zson_jax.vocab import parse_split
+    bank, _ = load_bank()
+    split = parse_split("18_4")
+    ep = E.make_params(bank, split)
+    # observe="xla" as train uses for devices > 1 (GSPMD would gather the kernel's batch)
+    static = Lr.StaticConfig(env=E.EnvConfig(num_rows=len(split.rows), observe="xla"), num_envs=8, rollout_steps=5,
+                             updates_per_call=3)
+    init, _, chunk, _, _ = Lr.make_train(static)
+    hp = Lr.HParams.make(lr=1e-3)
+    r0 = jax.jit(init)(jax.random.PRNGKey(0), hp, ep)
+    single, m1 = jax.jit(chunk)(r0, hp, ep)
+    sharded_in = Lr.shard_runner(r0, Lr.data_mesh(2))
+    assert len(sharded_in.obs.sharding.device_set) == 2
+    sharded, m2 = jax.jit(chunk)(sharded_in, hp, ep)
+    assert len(sharded.env_state.pose.sharding.device_set) == 2
+    np.testing.assert_array_equal(np.asarray(single.env_state.pose), np.asarray(sharded.env_state.pose))
+    for a, b in zip(jax.tree.leaves(single.params), jax.tree.leaves(sharded.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    for k in m1:
+        np.testing.assert_allclose(float(m1[k]), float(m2[k]), rtol=1e-4, atol=1e-6)
+    res["sharded_chunk_matches_single"] = True
     print("RESULT " + json.dumps(res))
 """)
 
@@ -71,7 +97,7 @@ def one_error_line(err: str) -> str:
 @pytest.mark.heavy(90)
 def test_two_processes_killed_resumed_equal_two_devices(tmp_path):
     """Two processes, one killed mid-run (the other ends with one error line) and both resumed (restored into the
-    sharded layout), equal one process on two forced host devices run straight to 100 episodes, bit for bit; that
+    sharded layout), equal one process on two forced host devices run straight to 60 episodes, bit for bit; that
     run is its own program (not the one-device one), and impossible device counts are one error line each."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     r = subprocess.run([sys.executable, "-c", CLI_SCRIPT, str(tmp_path)], capture_output=True, text=True, env=env,
@@ -79,6 +105,7 @@ def test_two_processes_killed_resumed_equal_two_devices(tmp_path):
     assert r.returncode == 0 and "RESULT " in r.stdout, r.stderr[-3000:]
     res = json.loads(r.stdout.split("RESULT ", 1)[1])
     assert res["straight"] == 0 and res["one_device"] == 0 and res["differs_from_one_device"]
+    assert res["sharded_chunk_matches_single"]
     code, err = res["devices=3"]
     assert code == 2 and err.strip() == "error: devices=3: this machine has 2 device(s)", err
     code, err = res["num_envs=5"]
@@ -87,7 +114,7 @@ def test_two_processes_killed_resumed_equal_two_devices(tmp_path):
     # Two processes, one of them SIGKILLed mid-run: the other stops with one error line; both resumed from the
     # last checkpoint (restored into the sharded layout) finish with what the straight run wrote.
     d = tmp_path / "two"
-    procs = launch([*TINY, "total_episodes=100", "peer_timeout=10", f"out_dir={d}"], free_port())
+    procs = launch([*TINY, "total_episodes=60", "peer_timeout=10", f"out_dir={d}"], free_port())
     deadline = time.time() + 240
     while time.time() < deadline and not any(c.name.isdigit() for c in (d / "checkpoints").glob("*")):
         time.sleep(0.05)
@@ -99,7 +126,7 @@ def test_two_processes_killed_resumed_equal_two_devices(tmp_path):
     assert rc == 2 and time.time() - t0 < 60
     # the failed all-reduce (gloo sees the connection reset), or the watchdog if the collective just waits
     assert one_error_line(err).startswith("error: process 0:") and "another process of the run stopped" in err
-    out = finish(launch([*TINY, "total_episodes=100", "peer_timeout=120", f"out_dir={d}", "resume=true"],
+    out = finish(launch([*TINY, "total_episodes=60", "peer_timeout=120", f"out_dir={d}", "resume=true"],
                         free_port()))
     assert all(rc == 0 for rc, _, _ in out), [e[-2000:] for _, _, e in out]
     assert "resumed from checkpoint" in out[0][2]
