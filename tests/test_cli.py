@@ -155,9 +155,10 @@ def test_reproducible_and_guarded_out_dir(tmp_path):
     # The reference was recorded before the attention kernel, with XLA's attention (what attention=xla keeps, and
     # what a run whose config.json lacks the key resumes and evaluates with).
     # Reproducible: the same command gives, byte for byte, what it gave in another process at another commit
-    # (the stored reference), so a second run here would add nothing.
+    # (the stored reference), so a second run here would add nothing; run in this process, it also shows that
+    # the arrays this process keeps from earlier tests (the bank, the environment arrays) change nothing.
     a, b = tmp_path / "a", tmp_path / "b"
-    r = run("zson_jax.train", *XLA_TINY, "total_episodes=60", f"out_dir={a}")
+    r = call("zson_jax.train", *XLA_TINY, "total_episodes=60", f"out_dir={a}")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "| SSNet (this run" in r.stdout and "| Random (same evaluator) |" in r.stdout
     ma, ea = read_run(a)
@@ -197,7 +198,7 @@ def test_reproducible_and_guarded_out_dir(tmp_path):
 @pytest.mark.heavy(25)
 def test_baseline_model_trains_and_evaluates_from_the_command_line(tmp_path):
     d = tmp_path / "mj"
-    r = run("zson_jax.train", *TINY, "model=mjolnir", "total_episodes=30", f"out_dir={d}")
+    r = call("zson_jax.train", *TINY, "model=mjolnir", "total_episodes=30", f"out_dir={d}")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "| MJOLNIR-o (this run" in r.stdout and "| MJOLNIR-o (paper) |" in r.stdout
     assert json.loads((d / "config.json").read_text())["model"] == "mjolnir"
@@ -279,7 +280,7 @@ def test_nan_in_training_stops_with_last_good_checkpoint(tmp_path):
 
 @pytest.mark.heavy(15)
 def test_bench_prints_one_json_line():
-    r = run("zson_jax.bench", "num_envs=8", "rollout_steps=4", "updates_per_call=2", "env_steps_per_call=10",
+    r = call("zson_jax.bench", "num_envs=8", "rollout_steps=4", "updates_per_call=2", "env_steps_per_call=10",
             "repeats=1", "matmul_size=256", "eval_episodes_per_room=2")
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])

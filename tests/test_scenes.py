@@ -1,6 +1,4 @@
 import json
-import subprocess
-import sys
 
 import networkx as nx
 import numpy as np
@@ -102,7 +100,9 @@ def test_real_bank_summary(bank):
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "zson_jax.scenes", *args], capture_output=True, text=True)
+    from test_cli import call  # in this process: the bank is read once
+
+    return call("zson_jax.scenes.__main__", *args)
 
 
 def test_cli_visible_and_bad_input(tmp_path):
