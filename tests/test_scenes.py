@@ -1,4 +1,5 @@
 import json
+import sys
 
 import networkx as nx
 import numpy as np
@@ -165,3 +166,23 @@ def test_bank_cache_reused_rebuilt_when_damaged_and_invalidated_by_its_inputs(tm
     monkeypatch.setattr(SC, "_source_hash", lambda: "edited compiler")  # an edit of the compiler's sources
     SC.load_bank(package)
     assert len(builds) == 4 and len(list((tmp_path / "cache").glob("bank-*.npz"))) == 3
+
+
+def test_scene_compile_spawns_workers_only_under_a_safe_main(monkeypatch):
+    """A spawned worker runs the top level of the parent's main script: a user's script without a __main__
+    guard would run again in every worker, so its compile stays in-process."""
+    import importlib.machinery
+    import types
+
+    import zson_jax.scenes as SC
+
+    script = types.ModuleType("__main__")
+    script.__file__, script.__spec__ = "/home/user/my_experiment.py", None
+    monkeypatch.setitem(sys.modules, "__main__", script)
+    assert not SC._spawn_safe()
+    script.__spec__ = importlib.machinery.ModuleSpec("zson_jax.train", None)  # python -m zson_jax.train
+    assert SC._spawn_safe()
+    script.__spec__ = importlib.machinery.ModuleSpec("my_experiment", None)  # python -m my_experiment
+    assert not SC._spawn_safe()
+    monkeypatch.setitem(sys.modules, "__main__", types.ModuleType("__main__"))  # python -c, a notebook
+    assert SC._spawn_safe()

@@ -313,6 +313,18 @@ def cache_dir() -> Path:
 PARALLEL_FROM = 16  # scenes: fewer compile faster in this process than the worker processes start
 
 
+def _spawn_safe() -> bool:
+    """Whether spawned workers may import this process's main module: a spawned child runs the top level of
+    the parent's main script, which in a user's script without a `__main__` guard would run its work again.
+    So only for no main file (an interactive session, `python -c`, a notebook) or this package's and pytest's
+    own modules."""
+    main = sys.modules.get("__main__")
+    if getattr(main, "__file__", None) is None:
+        return True
+    spec = getattr(main, "__spec__", None)
+    return spec is not None and spec.name.split(".")[0] in ("zson_jax", "pytest")
+
+
 def _compile_scenes(scenes: list[RawScene]) -> list[dict]:
     """compile_scene over the scenes, in worker processes (one per core, at most 8) when there are enough of
     them; the same arrays either way (each scene is compiled alone)."""
@@ -321,7 +333,7 @@ def _compile_scenes(scenes: list[RawScene]) -> list[dict]:
     except AttributeError:  # not Linux
         cores = os.cpu_count() or 1
     workers = min(cores, 8, len(scenes) // (PARALLEL_FROM // 2))
-    if len(scenes) < PARALLEL_FROM or workers < 2:
+    if len(scenes) < PARALLEL_FROM or workers < 2 or not _spawn_safe():
         return [compile_scene(s) for s in scenes]
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
