@@ -98,7 +98,8 @@ def one_error_line(err: str) -> str:
 def test_two_processes_killed_resumed_equal_two_devices(tmp_path):
     """Two processes, one killed mid-run (the other ends with one error line) and both resumed (restored into the
     sharded layout), equal one process on two forced host devices run straight to 60 episodes, bit for bit; that
-    run is its own program (not the one-device one), and impossible device counts are one error line each."""
+    run is its own program (not the one-device one), and impossible device counts are one error line each; in the
+    same two-device process, a chunk on a runner sharded over the mesh equals the one-device chunk to tolerance."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     r = subprocess.run([sys.executable, "-c", CLI_SCRIPT, str(tmp_path)], capture_output=True, text=True, env=env,
                        timeout=500)
