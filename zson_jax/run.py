@@ -73,7 +73,7 @@ class Experiment:
     """What a config builds: the split, the model's spec, the bank's device arrays, the static config and (for a
     trainable model) the train functions."""
 
-    def __init__(self, cfg: TrainConfig, bank_info=None, params_cache: dict | None = None):
+    def __init__(self, cfg: TrainConfig, bank_info=None):
         self.cfg = cfg
         self.split = parse_split(cfg.split)
         self.spec = models.get(cfg.model)
@@ -81,16 +81,11 @@ class Experiment:
         # A sharded run builds observations with XLA: GSPMD cannot split the kernel's batch and would gather it.
         observe = "xla" if cfg.observe == "auto" and sharded(cfg) else cfg.observe
         self.env_cfg = E.EnvConfig(num_rows=len(self.split.rows), observe=observe)
-        # params_cache: experiments built one after another (a sweep's programs) share the arrays of a split;
-        # partial_reward(_scale) is traced (HParams), so the arrays' own copy of it is never read in training.
-        key = (self.split.name, tuple(self.split.unseen), cfg.glove, self.spec.tables, cfg.partial_reward_scale,
-               cfg.partial_reward, self.info.get("package"))
-        cache = {} if params_cache is None else params_cache
-        if key not in cache:
-            cache[key] = E.make_params(self.bank, self.split, cfg.partial_reward_scale, cfg.glove or None,
-                                       tables=self.spec.tables, package=self.info.get("package"),
-                                       partial_reward=cfg.partial_reward)
-        self.env_params = cache[key]
+        # env.make_params keeps the last few splits' arrays (a sweep's programs share them); partial_reward and
+        # its scale are traced (HParams), so the arrays' own copies are never read in training.
+        self.env_params = E.make_params(self.bank, self.split, cfg.partial_reward_scale, cfg.glove or None,
+                                        tables=self.spec.tables, package=self.info.get("package"),
+                                        partial_reward=cfg.partial_reward)
         self.static = static_config(cfg, self.env_cfg)
         self.hp = hparams(cfg)
         if self.spec.trainable:
