@@ -167,10 +167,10 @@ def run(argv: list[str]) -> int:
     print(f"sweep of {len(members)} members into {out}, {len(groups)} program(s), one after another:")
     banks = {b: load_bank(b or None) for b in sorted({mb.cfg.bank for mb in members})}
     gflops = matmul_gflops(1024, 2)
-    progs, need, secs, shared = [], 0, 0.0, {}
+    progs, need, secs = [], 0, 0.0
     for g, group in enumerate(groups):
         # programs of one split share its device arrays
-        ex = Experiment(group[0].cfg, banks[group[0].cfg.bank], shared)
+        ex = Experiment(group[0].cfg, banks[group[0].cfg.bank])
         prog = compile_program([mb.cfg for mb in group], vmapped=True, ex=ex)
         est = estimate_seconds(prog, group, gflops)
         print(f"  program {g + 1}: {describe(group)}\n    memory of its training call {prog.memory_bytes / 2**30:.2f} "
