@@ -7,12 +7,13 @@ PY := $(VENV)/bin/python
 
 setup: $(VENV)/.installed
 
-# Byte-compiled at install (pip's default), not left to first use: PYTHONDONTWRITEBYTECODE is set on the CI
-# machines, so files imported uncompiled would be compiled again by every process.
+# uv fetches in parallel, less than half pip's time (docs/performance.md); pip where uv cannot be had.
+# Byte-compiled at install: PYTHONDONTWRITEBYTECODE is set on the CI machines, so files imported
+# uncompiled would be compiled again by every process.
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e ".[test]"
+	( $(PY) -m pip install -q uv && $(PY) -m uv pip install -q --python $(PY) --compile-bytecode -e ".[test]" ) || \
+	  ( $(PY) -m pip install -q --upgrade pip && $(PY) -m pip install -q -e ".[test]" )
 	touch $@
 
 # Two workers: the suite is mostly single-threaded compiles and subprocesses (--dist loadgroup measured 501 s

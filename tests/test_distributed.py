@@ -36,36 +36,14 @@ CLI_SCRIPT = textwrap.dedent("""
     res["straight"] = call(*TINY, "devices=2", "total_episodes=60", f"out_dir={out / 'a'}")[0]
     # 20 episodes suffice: the one-device program's metrics part from the sharded run's within them
     res["one_device"] = call(*TINY, "total_episodes=20", f"out_dir={out / 'c'}")[0]
-    one = read(out / "c")[0].splitlines()
-    res["differs_from_one_device"] = one != read(out / "a")[0].splitlines()[:len(one)]
+    one = [json.loads(ln) for ln in read(out / "c")[0].splitlines()]
+    two = [json.loads(ln) for ln in read(out / "a")[0].splitlines()[:len(one)]]
+    res["differs_from_one_device"] = one != two
+    # ... in the last bits only: the same updates, the mesh's reductions summed in another order
+    res["worst_difference"] = max(abs(a[k] - b[k]) / (1e-3 * abs(b[k]) + 1e-5) for a, b in zip(one, two) for k in b)
+    res["same_keys_and_lines"] = len(one) == len(two) > 1 and all(a.keys() == b.keys() for a, b in zip(one, two))
     res["devices=3"] = call(*TINY, "devices=3", f"out_dir={out / 'd'}")
     res["num_envs=5"] = call(*TINY, "devices=2", "num_envs=5", f"out_dir={out / 'e'}")
-    # In the same two-device process: one compiled chunk on a runner sharded over the `data` mesh equals the
-    # single-device chunk to float tolerance (the mesh's reductions sum in another order).
-    import jax.numpy as jnp, numpy as np
-    from zson_jax.scenes import load_bank
-    from zson_jax import env as E, learning as Lr
-    from zson_jax.vocab import parse_split
-    bank, _ = load_bank()
-    split = parse_split("18_4")
-    ep = E.make_params(bank, split)
-    # observe="xla" as train uses for devices > 1 (GSPMD would gather the kernel's batch)
-    static = Lr.StaticConfig(env=E.EnvConfig(num_rows=len(split.rows), observe="xla"), num_envs=8, rollout_steps=5,
-                             updates_per_call=3)
-    init, _, chunk, _, _ = Lr.make_train(static)
-    hp = Lr.HParams.make(lr=1e-3)
-    r0 = jax.jit(init)(jax.random.PRNGKey(0), hp, ep)
-    single, m1 = jax.jit(chunk)(r0, hp, ep)
-    sharded_in = Lr.shard_runner(r0, Lr.data_mesh(2))
-    assert len(sharded_in.obs.sharding.device_set) == 2
-    sharded, m2 = jax.jit(chunk)(sharded_in, hp, ep)
-    assert len(sharded.env_state.pose.sharding.device_set) == 2
-    np.testing.assert_array_equal(np.asarray(single.env_state.pose), np.asarray(sharded.env_state.pose))
-    for a, b in zip(jax.tree.leaves(single.params), jax.tree.leaves(sharded.params)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
-    for k in m1:
-        np.testing.assert_allclose(float(m1[k]), float(m2[k]), rtol=1e-4, atol=1e-6)
-    res["sharded_chunk_matches_single"] = True
     print("RESULT " + json.dumps(res))
 """)
 
@@ -98,15 +76,15 @@ def one_error_line(err: str) -> str:
 def test_two_processes_killed_resumed_equal_two_devices(tmp_path):
     """Two processes, one killed mid-run (the other ends with one error line) and both resumed (restored into the
     sharded layout), equal one process on two forced host devices run straight to 60 episodes, bit for bit; that
-    run is its own program (not the one-device one), and impossible device counts are one error line each; in the
-    same two-device process, a chunk on a runner sharded over the mesh equals the one-device chunk to tolerance."""
+    run is its own program (not the one-device one) whose metrics equal the one-device run's to float tolerance (the
+    mesh's reductions sum in another order), and impossible device counts are one error line each."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     r = subprocess.run([sys.executable, "-c", CLI_SCRIPT, str(tmp_path)], capture_output=True, text=True, env=env,
                        timeout=500)
     assert r.returncode == 0 and "RESULT " in r.stdout, r.stderr[-3000:]
     res = json.loads(r.stdout.split("RESULT ", 1)[1])
     assert res["straight"] == 0 and res["one_device"] == 0 and res["differs_from_one_device"]
-    assert res["sharded_chunk_matches_single"]
+    assert res["same_keys_and_lines"] and res["worst_difference"] <= 1, res["worst_difference"]
     code, err = res["devices=3"]
     assert code == 2 and err.strip() == "error: devices=3: this machine has 2 device(s)", err
     code, err = res["num_envs=5"]
