@@ -16,12 +16,11 @@ $(VENV)/.installed: pyproject.toml
 	  ( $(PY) -m pip install -q --upgrade pip && $(PY) -m pip install -q -e ".[test]" )
 	touch $@
 
-# Two workers: the suite is mostly single-threaded compiles and subprocesses (--dist loadgroup measured 501 s
-# and --dist worksteal 465 s against 435 s of pytest on a fresh clone: docs/performance.md).
+# Two workers: the suite is mostly single-threaded compiles and subprocesses. worksteal: a worker that runs
+# dry takes tests queued for the other, so both end together (the long tests go first: tests/conftest.py).
 test: setup
-	$(PY) -m pytest -n 2
+	$(PY) -m pytest -n 2 --dist worksteal
 
-# A short real training run (a few minutes on 2 CPU cores) that ends with the evaluation table.
 train: setup
 	$(PY) -m zson_jax.train split=14_8 preset=quick out_dir=runs/quick resume=true
 

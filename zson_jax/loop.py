@@ -135,7 +135,9 @@ def _member(runner, i):
     return _take(runner, i)
 
 
+@jax.jit
 def _stack(trees):
+    """Members' states as one vmapped runner: one compiled call, not one stacking dispatch per leaf."""
     return jax.tree.map(lambda *x: jnp.stack(x), *trees)
 
 
@@ -320,7 +322,7 @@ def _resume(members: list[Member], runner, vmapped: bool, ex: Experiment):
     host0 = {k: 0 for k in HOST_KEYS}
     states, steps = [], []
     for i, mb in enumerate(members):
-        template = _take(runner, i) if vmapped else runner
+        template = _member(runner, i) if vmapped else runner
         step, state = None, template
         if mb.cfg.resume and mb.ckpt.latest() is not None:
             step, state, mb.host = mb.ckpt.restore(template, host0)
