@@ -110,9 +110,16 @@ def test_custom_splits_in_a_sweep_use_semicolons():
     assert [len(g) for g in groups] == [4, 4]  # num_envs fixes shapes: two programs of four vmapped members
 
 
-def test_memory_refusal_before_anything_is_written(tmp_path):
+def test_memory_refusal_before_anything_is_written(tmp_path, monkeypatch):
+    from zson_jax import loop
+
+    monkeypatch.setattr(loop, "available_memory", lambda: 8 * 2**30)  # the same on every machine
     out = tmp_path / "huge"
-    assert_user_error(call("zson_jax.train", "num_envs=2000000", f"out_dir={out}"), "needs about")
+    # 2,000,000 environments' state alone is 11 GiB: refused before the compile
+    assert_user_error(call("zson_jax.train", "num_envs=2000000", f"out_dir={out}"),
+                      "needs about 11.2 GiB (its training state alone), more than the 8.0 GiB available")
     assert not out.exists()
-    assert_user_error(call("zson_jax.sweep", "num_envs=2000000", "seed=0,1", f"out_dir={out}"), "needs about")
+    # two members of 400,000 hold 4.5 GiB of state, and their 20-step rollouts far more: refused after it
+    assert_user_error(call("zson_jax.sweep", "num_envs=400000", "seed=0,1", f"out_dir={out}"),
+                      "GiB (XLA's count of the training call), more than the 8.0 GiB available")
     assert not out.exists()

@@ -49,10 +49,10 @@ class TrainConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # A short real run: about 3.5 minutes on 2 CPU cores (see README). 64 environments give 1.8x more updates
-    # per second than 128 (9,300 against 11,100 env steps/s), and learning speed is bound by updates here.
-    "quick": {"num_envs": 64, "rollout_steps": 20, "total_episodes": 120_000, "lr": 1e-3,
-              "eval_episodes_per_room": 100, "checkpoint_every": 100},
+    # A short real run (see README): 16 environments x 5 steps make the most updates per second, and at this
+    # budget learning is bound by updates; seeds 0, 1 and 2 all take off within it (docs/training.md).
+    "quick": {"num_envs": 16, "rollout_steps": 5, "total_episodes": 25_000, "lr": 1e-3,
+              "eval_episodes_per_room": 100, "checkpoint_every": 500},
 }
 
 # Keys added after runs were recorded, with the value those runs used (their config.json lacks the key).

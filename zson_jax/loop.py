@@ -72,9 +72,10 @@ class Program:
     compile_s: float
 
 
-def compile_program(cfgs: list[TrainConfig], vmapped: bool, ex: Experiment | None = None) -> Program:
+def compile_program(cfgs: list[TrainConfig], vmapped: bool, ex: Experiment | None = None, what: str = "") -> Program:
     """Build the experiment and compile its update call from the shapes alone (`jax.eval_shape`), so that the
-    memory it needs is known before a byte of the runner exists."""
+    memory it needs is known before a byte of the runner exists. With `what` (the program's name in the error
+    line), a training state that alone exceeds the available memory is refused before the compile."""
     ex = ex or Experiment(cfgs[0])
     if vmapped:
         keys = jnp.stack([jax.random.PRNGKey(c.seed) for c in cfgs])
@@ -85,6 +86,8 @@ def compile_program(cfgs: list[TrainConfig], vmapped: bool, ex: Experiment | Non
         keys, hp = jax.random.PRNGKey(cfgs[0].seed), ex.hp
         init, chunk = jax.jit(ex.init), jax.jit(ex.chunk)
     shapes = jax.eval_shape(init, keys, hp, ex.env_params)
+    if what and not sharded(ex.cfg):  # hopeless sizes fail in a second rather than after the compile
+        check_memory(sum(s.size * s.dtype.itemsize for s in jax.tree.leaves(shapes)), what, "its training state alone")
     if sharded(ex.cfg):  # compiled for the sharded layout the run will use
         shardings = Lr.runner_shardings(shapes, Lr.data_mesh(ex.cfg.devices or None))
         shapes = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, shardings)
@@ -96,10 +99,10 @@ def compile_program(cfgs: list[TrainConfig], vmapped: bool, ex: Experiment | Non
     return Program(ex, list(cfgs), vmapped, keys, hp, init, compiled, int(need), time.perf_counter() - t0)
 
 
-def check_memory(need: int, what: str):
+def check_memory(need: int, what: str, counted: str = "XLA's count of the training call"):
     have = available_memory()
     if need > have:
-        raise UserError(f"{what} needs about {need / 2**30:.1f} GiB (XLA's count of the training call), more than "
+        raise UserError(f"{what} needs about {need / 2**30:.1f} GiB ({counted}), more than "
                         f"the {have / 2**30:.1f} GiB available; lower num_envs or rollout_steps")
 
 

@@ -171,12 +171,13 @@ def run(argv: list[str]) -> int:
     for g, group in enumerate(groups):
         # programs of one split share its device arrays
         ex = Experiment(group[0].cfg, banks[group[0].cfg.bank])
-        prog = compile_program([mb.cfg for mb in group], vmapped=True, ex=ex)
+        what = f"program {g + 1} ({describe(group)})"
+        prog = compile_program([mb.cfg for mb in group], vmapped=True, ex=ex, what=what)
         est = estimate_seconds(prog, group, gflops)
         print(f"  program {g + 1}: {describe(group)}\n    memory of its training call {prog.memory_bytes / 2**30:.2f} "
               f"GiB, about {est / 60:.0f} min (rough: {ASSUMED_EPISODE_STEPS} steps per episode, counted FLOPs)",
               flush=True)
-        check_memory(prog.memory_bytes, f"program {g + 1} ({describe(group)})")
+        check_memory(prog.memory_bytes, what)
         progs.append(prog)
         need, secs = max(need, prog.memory_bytes), secs + est
     print(f"  estimated: about {secs / 60:.0f} min in all, peak memory about {need / 2**30:.2f} GiB for training "

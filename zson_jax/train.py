@@ -36,8 +36,9 @@ def run(cfg: TrainConfig) -> dict:
     resumed = check_out_dir(cfg)  # a guarded or unwritable out_dir fails before the compile
     if D.is_main():
         check_writable(Path(cfg.out_dir))
-    prog = compile_program([cfg], vmapped=False)
-    check_memory(prog.memory_bytes, f"num_envs={cfg.num_envs} rollout_steps={cfg.rollout_steps} model={cfg.model}")
+    what = f"num_envs={cfg.num_envs} rollout_steps={cfg.rollout_steps} model={cfg.model}"
+    prog = compile_program([cfg], vmapped=False, what=what)
+    check_memory(prog.memory_bytes, what)
     if D.process_count() > 1:  # process 0 writes the run directory; the others join once it exists
         out = prepare_out_dir(cfg, resumed) if D.is_main() else Path(cfg.out_dir)
         D.barrier("out_dir")
