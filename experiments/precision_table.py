@@ -1,7 +1,8 @@
 """float32 against bfloat16 LSTM products, same seeds: `python experiments/precision_table.py` prints the
 markdown table of docs/performance.md from the runs kept in experiments/results (seed 0:
 make_train_quick_14_8 and quick_float32_14_8; seeds 1-2: precision/seed_S_DTYPE), each made with
-`python -m zson_jax.train split=14_8 preset=quick seed=S matmul_dtype=DTYPE`."""
+`python -m zson_jax.train split=14_8 num_envs=64 rollout_steps=20 total_episodes=120000 lr=1e-3 eval_episodes_per_room=100
+seed=S matmul_dtype=DTYPE` (the quick preset of the time)."""
 
 import json
 from pathlib import Path

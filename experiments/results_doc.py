@@ -40,7 +40,8 @@ def side_by_side(res: Path) -> list[str]:
         return []
     rows["Random (same evaluator)"] = rnd
     return ["## The models side by side: short runs on 14_8", "",
-            "Each trained with `preset=quick` (64 environments, lr 1e-3; MJOLNIR-o with total_episodes=80000 to stay "
+            "Each trained with the quick preset of the time (64 environments x 20 steps, 120,000 episodes, lr 1e-3; "
+            "today's `preset=quick` is 16 x 5 at 25,000 episodes; MJOLNIR-o with total_episodes=80000 to stay "
             "within 30 minutes), evaluated on the same 800 test episodes; seed 0. " + "; ".join(notes) + ".", "",
             table(rows, "14_8", paper=("Random", "ZS-Baseline", "MJOLNIR-o", "SSNet")), ""]
 
