@@ -13,8 +13,9 @@ import jax
 import numpy as np
 import pytest
 
+# lr=7e-4: the default when the stored references were made
 TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=10",
-        "eval_episodes_per_room=2"]
+        "eval_episodes_per_room=2", "lr=7e-4"]
 XLA_TINY = [*TINY, "attention=xla"]
 
 
@@ -131,7 +132,7 @@ def test_ssnet_ablation_matches_reference(tmp_path):
     saved = json.loads((REFERENCE / "ssnet_reference_sa_off" / "config.json").read_text())
     args = [f"{k}={str(saved[k]).lower() if isinstance(saved[k], bool) else saved[k]}"
             for k in ("split", "self_attention", "partial_reward", "matmul_dtype", "num_envs", "rollout_steps",
-                      "updates_per_call", "checkpoint_every", "eval_episodes_per_room", "total_episodes")]
+                      "updates_per_call", "checkpoint_every", "eval_episodes_per_room", "total_episodes", "lr")]
     r = call("zson_jax.train", *args, f"out_dir={d}")
     assert r.returncode == 0, r.stderr[-3000:]
     assert_matches_reference(d, "ssnet_reference_sa_off")

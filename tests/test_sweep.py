@@ -13,8 +13,8 @@ from zson_jax import sweep
 
 REF = Path(__file__).parent / "data" / "sweep_reference"  # tests/data/make_sweep_reference.sh makes it
 # checkpoint_every does not change what a run computes (the references were made with 2): fewer saves, a faster test
-ARGS = [*(a for a in TINY if not a.startswith("checkpoint_every=")), "checkpoint_every=10", "total_episodes=100",
-        "seed=0,1", "lr=7e-4,1e-3"]
+ARGS = [*(a for a in TINY if not a.startswith(("checkpoint_every=", "lr="))), "checkpoint_every=10",
+        "total_episodes=100", "seed=0,1", "lr=7e-4,1e-3"]
 NAMES = ("seed=0,lr=7e-4", "seed=0,lr=1e-3", "seed=1,lr=7e-4", "seed=1,lr=1e-3")
 
 
@@ -116,10 +116,10 @@ def test_memory_refusal_before_anything_is_written(tmp_path, monkeypatch):
     monkeypatch.setattr(loop, "available_memory", lambda: 8 * 2**30)  # the same on every machine
     out = tmp_path / "huge"
     # 2,000,000 environments' state alone is 11 GiB: refused before the compile
-    assert_user_error(call("zson_jax.train", "num_envs=2000000", f"out_dir={out}"),
+    assert_user_error(call("zson_jax.train", "num_envs=2000000", "rollout_steps=20", f"out_dir={out}"),
                       "needs about 11.2 GiB (its training state alone), more than the 8.0 GiB available")
     assert not out.exists()
     # two members of 400,000 hold 4.5 GiB of state, and their 20-step rollouts far more: refused after it
-    assert_user_error(call("zson_jax.sweep", "num_envs=400000", "seed=0,1", f"out_dir={out}"),
+    assert_user_error(call("zson_jax.sweep", "num_envs=400000", "rollout_steps=20", "seed=0,1", f"out_dir={out}"),
                       "GiB (XLA's count of the training call), more than the 8.0 GiB available")
     assert not out.exists()

@@ -21,10 +21,11 @@ class TrainConfig:
     partial_reward: bool = True
     partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
     seed: int = 0
-    num_envs: int = 256
-    rollout_steps: int = 20
+    # the recipe (docs/training.md, "Choosing the recipe"): 16 environments x 5 steps at lr 1e-3
+    num_envs: int = 16
+    rollout_steps: int = 5
     total_episodes: int = 900_000  # the paper's budget
-    lr: float = 7e-4
+    lr: float = 1e-3
     gamma: float = 0.99
     gae_tau: float = 1.0
     entropy_coef: float = 0.01
@@ -45,7 +46,7 @@ class TrainConfig:
     bank: str = ""  # a scene file of `python -m zson_jax.scenes import`; empty: the packaged 120 iTHOR scenes
     out_dir: str = "runs/default"
     resume: bool = False
-    preset: str = ""  # "quick": the README's short run
+    preset: str = ""  # "quick": the README's short run; "paper": the paper's 900,000 episodes
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -53,6 +54,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # budget learning is bound by updates; seeds 0, 1 and 2 all take off within it (docs/training.md).
     "quick": {"num_envs": 16, "rollout_steps": 5, "total_episodes": 25_000, "lr": 1e-3,
               "eval_episodes_per_room": 100, "checkpoint_every": 500},
+    # The recipe at the paper's budget, with an evaluation every 100,000 episodes (the paper's Fig. 4).
+    "paper": {"num_envs": 16, "rollout_steps": 5, "total_episodes": 900_000, "lr": 1e-3, "eval_every": 100_000},
 }
 
 # Keys added after runs were recorded, with the value those runs used (their config.json lacks the key).
