@@ -21,6 +21,7 @@ $(VENV)/.installed: pyproject.toml
 test: setup
 	$(PY) -m pytest -n 2 --dist worksteal
 
+# A short real training run (a few minutes on 2 CPU cores) that ends with the evaluation table.
 train: setup
 	$(PY) -m zson_jax.train split=14_8 preset=quick out_dir=runs/quick resume=true
 
