@@ -5,6 +5,7 @@ copies RUN_DIR, a run or a sweep, in as NAME)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import statistics
@@ -12,7 +13,7 @@ import sys
 from pathlib import Path
 
 from zson_jax import models
-from zson_jax.config import from_saved
+from zson_jax.config import RUN_INDEPENDENT, TrainConfig, from_saved
 from zson_jax.evaluation import table
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -21,6 +22,18 @@ KEEP = ("config.json", "versions.json", "eval.json", "eval_random.json", "metric
 TAKE_OFF = 30.0  # final seen SR (%) on the validation scenes above which a seed counts as taken off (random: ~9)
 # Short runs of each model of the paper's Table 1 on 14_8 (each at most 30 minutes on the 2 cores).
 SIDE_BY_SIDE = ("make_train_quick_14_8", "quick_zs_baseline_14_8", "quick_mjolnir_14_8")
+
+
+def command_keys(cfg: dict) -> str:
+    """The train keys that reproduce a record with today's defaults: model, split, seed, its length and every
+    key whose value differs from today's default (those that only say how or where a run goes left out)."""
+    defaults = dataclasses.asdict(TrainConfig())
+    skip = (RUN_INDEPENDENT - {"total_episodes", "eval_every", "eval_scenes"}) | {"checkpoint_every", "preset"}
+    text = lambda v: str(v).lower() if isinstance(v, bool) else str(v)  # noqa: E731  (as typed: true, not True)
+    keys = ["model", "split", "seed", "total_episodes"] + sorted(
+        k for k in cfg if k in defaults and k not in skip and k not in ("model", "split", "seed", "total_episodes")
+        and cfg[k] != defaults[k])
+    return " ".join(f"{k}={text(cfg[k])}" for k in keys)
 
 
 def side_by_side(res: Path) -> list[str]:
@@ -206,8 +219,7 @@ def main(argv):
         secs = sum(t["seconds"] for t in timing)
         last = metrics[-1]
         label = models.get(cfg["model"]).label
-        overrides = " ".join(f"{k}={cfg[k]}" for k in ("model", "split", "num_envs", "lr", "total_episodes", "eval_every",
-                                                         "eval_episodes_per_room", "seed", "matmul_dtype"))
+        overrides = command_keys(cfg)
         lines += [f"## {d.name}", "", f"`python -m zson_jax.train {overrides} out_dir=runs/{d.name}`", "",
                   f"{last['episodes']} training episodes, {last['env_steps']} env steps in {secs / 60:.1f} min of "
                   f"update time ({last['env_steps'] / secs:,.0f} env steps/s, 2-core CPU); final running "
