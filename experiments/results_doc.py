@@ -107,6 +107,8 @@ def sweep_tables(res: Path) -> list[str]:
         secs = sum(sum(json.loads(ln)["seconds"] for ln in (d / m / "timing.jsonl").read_text().splitlines())
                    for m in firsts)
         lines += [f"## Sweep {d.name}", "", f"`{listing['command']}`", "",
+                  f"The first member with today's keys (a preset's values may have changed since): "
+                  f"`{command_keys(cfg)}`.", "",
                   f"{len(listing['members'])} members in {len(listing['programs'])} programs; split {cfg['split']}, "
                   f"{cfg['total_episodes']:,} episodes per member; {secs / 60:.1f} min of update time for all "
                   f"programs (their members vmapped). Mean (sd) over seeds, SR / SPL:", "",
