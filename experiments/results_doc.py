@@ -209,6 +209,9 @@ def main(argv):
              "SR / SPL in percent on the 40 test scenes, the evaluation episode list of eval_seed 0.", ""]
     runs = sorted(p for p in res.iterdir() if (p / "eval.json").exists())
     lines += side_by_side(res)
+    summary = res / "RECIPE_SUMMARY.md"  # the recipe study's conclusions so far, written by its author
+    if summary.exists():
+        lines += [summary.read_text().strip(), ""]
     lines += recipe_tables(res)
     lines += sweep_tables(res)
     lines += seed_tables(runs)
