@@ -1,4 +1,4 @@
-"""How a trained run's evaluation episodes end: `python experiments/how_episodes_end.py RUN_DIR [scenes=val]
+"""How a trained run's evaluation episodes end: `python experiments/how_episodes_end.py run_dir=DIR [scenes=val]
 [episodes_per_room=250] [checkpoint=-1]` prints, per class group, how often the episode ends with Done (and
 how often that Done succeeds) by the largest cosine similarity to the target among the objects in view when
 Done is taken, then per target class its SR and how often it takes Done. Writes nothing (the recipe study's
@@ -6,6 +6,7 @@ question: does the policy fail on unseen targets by stopping in the wrong place,
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -17,10 +18,19 @@ from zson_jax import env as E
 from zson_jax import evaluation as EV
 from zson_jax import models
 from zson_jax.actions import ACTIONS
+from zson_jax.config import parse_overrides
 from zson_jax.errors import UserError, cli
 from zson_jax.learning import model_env
 from zson_jax.run import load_run
 from zson_jax.vocab import TARGETS
+
+@dataclasses.dataclass
+class EndsConfig:
+    run_dir: str = ""
+    scenes: str = "val"  # val or test
+    episodes_per_room: int = 250
+    checkpoint: int = -1  # -1: the latest
+
 
 BINS = (-1.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.01)
 DONE = ACTIONS.index("Done")
@@ -49,7 +59,7 @@ def analyse(run_dir: Path, scenes="val", per_room=250, checkpoint=-1) -> str:
         for lo, hi in zip(BINS[:-1], BINS[1:]):
             k = m & done & (cs >= lo) & (cs < hi)
             if k.any():
-                where = f"below {hi:.1f}, or nothing in view" if lo < 0 else f"[{lo:.1f}, {min(hi, 1):.1f}]"
+                where = f"below {hi:.1f}, or nothing in view" if lo < 0 else f"[{lo:.1f}, {min(hi, 1):.1f}{']' if hi > 1 else ')'}"
                 out.append(f"| {group} | {where} | {k.sum()} | {100 * k.sum() / m.sum():.1f}% | "
                            f"{100 * s[k].mean():.1f}% |")
         out.append(f"| {group} | no Done (the step limit) | {(m & ~done).sum()} | {100 * (m & ~done).sum() / m.sum():.1f}% | - |")
@@ -64,20 +74,12 @@ def analyse(run_dir: Path, scenes="val", per_room=250, checkpoint=-1) -> str:
 
 @cli
 def main(argv) -> int:
-    if not argv:
-        raise UserError("pass RUN_DIR [scenes=val|test] [episodes_per_room=N] [checkpoint=STEP]")
-    opts = dict(a.split("=", 1) for a in argv[1:] if "=" in a)
-    unknown = set(opts) - {"scenes", "episodes_per_room", "checkpoint"}
-    if unknown or len(opts) != len(argv) - 1:
-        raise UserError(f"unknown argument(s) {', '.join(sorted(unknown)) or argv[1:]}: scenes=, episodes_per_room=, "
-                        f"checkpoint= only")
-    try:
-        per_room, ckpt = int(opts.get("episodes_per_room", 250)), int(opts.get("checkpoint", -1))
-    except ValueError as e:
-        raise UserError(f"episodes_per_room and checkpoint take integers ({e})")
-    if opts.get("scenes", "val") not in ("val", "test"):
-        raise UserError(f"scenes={opts['scenes']}: val or test")
-    print(analyse(Path(argv[0]), opts.get("scenes", "val"), per_room, ckpt))
+    cfg = parse_overrides(EndsConfig, argv)
+    if not cfg.run_dir:
+        raise UserError("pass run_dir=DIR [scenes=val|test] [episodes_per_room=N] [checkpoint=STEP]")
+    if cfg.scenes not in ("val", "test"):
+        raise UserError(f"scenes={cfg.scenes}: val or test")
+    print(analyse(Path(cfg.run_dir), cfg.scenes, cfg.episodes_per_room, cfg.checkpoint))
     return 0
 
 
