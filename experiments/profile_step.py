@@ -1,5 +1,5 @@
 """Where the time of a training update (or of the environment loop) goes: `python experiments/profile_step.py
-[train|env] [num_envs=256] [matmul_dtype=bfloat16] [top=25]` traces one compiled call with jax.profiler and
+[train|env] [num_envs=256] [rollout_steps=20] [matmul_dtype=bfloat16] [attention=kernel] [weight_grad=hoisted] [top=25]` traces one compiled call with jax.profiler and
 prints the XLA operations that took longest, summed over the call, with the model or env code they come
 from (the op_name of the optimized HLO). Figures quoted in docs/performance.md."""
 
@@ -22,18 +22,19 @@ from zson_jax.scenes import load_bank
 from zson_jax.vocab import parse_split
 
 
-def compiled_call(what: str, num_envs: int, matmul_dtype: str):
+def compiled_call(what: str, num_envs: int, matmul_dtype: str, rollout_steps: int = 20, attention: str = "kernel",
+                  weight_grad: str = "hoisted"):
     split = parse_split("14_8")
     bank, _ = load_bank()
     ep = E.make_params(bank, split)
     ecfg = E.EnvConfig(num_rows=len(split.rows))
     if what == "train":
-        static = Lr.StaticConfig(env=ecfg, num_envs=num_envs, rollout_steps=20, updates_per_call=5,
-                                 matmul_dtype=matmul_dtype)
+        static = Lr.StaticConfig(env=ecfg, num_envs=num_envs, rollout_steps=rollout_steps, updates_per_call=5,
+                                 matmul_dtype=matmul_dtype, attention=attention, weight_grad=weight_grad)
         init, _, chunk, _, _ = Lr.make_train(static)
         hp = Lr.HParams.make()
         args = (jax.jit(init)(jax.random.PRNGKey(0), hp, ep), hp, ep)
-        return jax.jit(chunk).lower(*args).compile(), args, num_envs * 20 * 5
+        return jax.jit(chunk).lower(*args).compile(), args, num_envs * rollout_steps * 5
 
     env_loop = make_env_loop(ecfg, num_envs, 200)  # what zson_jax.bench measures as env_sps
     args = (jax.random.PRNGKey(0), ep)
@@ -44,7 +45,8 @@ def main(argv):
     what = argv[0] if argv and "=" not in argv[0] else "train"
     kv = dict(a.split("=", 1) for a in argv if "=" in a)
     n, dtype, top = int(kv.get("num_envs", 256)), kv.get("matmul_dtype", "bfloat16"), int(kv.get("top", 25))
-    compiled, args, steps = compiled_call(what, n, dtype)
+    compiled, args, steps = compiled_call(what, n, dtype, int(kv.get("rollout_steps", 20)), kv.get("attention", "kernel"),
+                                    kv.get("weight_grad", "hoisted"))
     jax.block_until_ready(compiled(*args))  # warm-up
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d, create_perfetto_trace=True):

@@ -13,10 +13,13 @@ import jax
 import numpy as np
 import pytest
 
+from zson_jax.config import from_saved
+
 # lr=7e-4: the default when the stored references were made
 TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=10",
         "eval_episodes_per_room=2", "lr=7e-4"]
-XLA_TINY = [*TINY, "attention=xla"]
+# the paths the stored references were made with (what a run whose config.json lacks the keys takes)
+XLA_TINY = [*TINY, "attention=xla", "weight_grad=per_step"]
 
 
 def run(module, *args, env=None, timeout=300):
@@ -129,10 +132,11 @@ def assert_matches_reference(d: Path, name: str):
 
 def test_ssnet_ablation_matches_reference(tmp_path):
     d = tmp_path / "sa_off"
-    saved = json.loads((REFERENCE / "ssnet_reference_sa_off" / "config.json").read_text())
+    saved = from_saved(json.loads((REFERENCE / "ssnet_reference_sa_off" / "config.json").read_text()))
     args = [f"{k}={str(saved[k]).lower() if isinstance(saved[k], bool) else saved[k]}"
             for k in ("split", "self_attention", "partial_reward", "matmul_dtype", "num_envs", "rollout_steps",
-                      "updates_per_call", "checkpoint_every", "eval_episodes_per_room", "total_episodes", "lr")]
+                      "updates_per_call", "checkpoint_every", "eval_episodes_per_room", "total_episodes", "lr",
+                      "weight_grad")]
     r = call("zson_jax.train", *args, f"out_dir={d}")
     assert r.returncode == 0, r.stderr[-3000:]
     assert_matches_reference(d, "ssnet_reference_sa_off")

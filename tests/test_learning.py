@@ -188,3 +188,27 @@ def test_bf16_training_update_close_to_float32(small):
     # Same episodes (actions are sampled from nearly equal logits with the same key), close loss.
     assert float(out["float32"]["episodes"]) == float(out["bfloat16"]["episodes"])
     assert float(out["bfloat16"]["loss"]) == pytest.approx(float(out["float32"]["loss"]), rel=0.05, abs=1e-3)
+
+
+@pytest.mark.parametrize("model,matmul_dtype", [("ssnet", "bfloat16"), ("mjolnir", "float32")])
+def test_hoisted_weight_gradient_equals_the_per_step_sum(model, matmul_dtype):
+    """weight_grad=hoisted forms the LSTM kernel's gradient as one product after the backward scan; autodiff
+    (per_step) sums T products inside it. Two updates from the same runner give the same metrics and parameters
+    to float32 rounding, and the kernel moves as far in both (a hoisted gradient that were dropped would
+    leave it where Adam's first steps of the other parameters alone put it: nowhere)."""
+    from zson_jax.config import TrainConfig
+    from zson_jax.run import Experiment
+
+    out = {}
+    for wg in Lr.WEIGHT_GRADS:
+        ex = Experiment(TrainConfig(split="18_4", model=model, matmul_dtype=matmul_dtype, num_envs=4, rollout_steps=5,
+                                    updates_per_call=2, weight_grad=wg))
+        r = jax.jit(ex.init)(jax.random.PRNGKey(3), ex.hp, ex.env_params)
+        r2, m = jax.jit(ex.chunk)(r, ex.hp, ex.env_params)
+        out[wg] = (r.params, r2.params, m)
+    p0, ph, mh = out["hoisted"]
+    _, pp, mp = out["per_step"]
+    chex.assert_trees_all_close(mh, mp, rtol=1e-5, atol=1e-6)
+    chex.assert_trees_all_close(ph, pp, rtol=0, atol=2e-6)
+    moved = np.abs(np.asarray(ph["params"]["lstm"]["kernel"] - p0["params"]["lstm"]["kernel"])).max()
+    assert moved > 1e-4, moved

@@ -47,6 +47,7 @@ class BenchConfig:
     matmul_dtype: str = TrainConfig.matmul_dtype  # as training uses by default
     observe: str = TrainConfig.observe
     attention: str = TrainConfig.attention
+    weight_grad: str = TrainConfig.weight_grad
     eval_episodes_per_room: int = 250  # the test list whose evaluation is timed (2,000 episodes for 14_8)
 
 
@@ -81,7 +82,7 @@ def main(argv) -> int:
     cfg = parse_overrides(BenchConfig, argv)
     tc = TrainConfig(split=cfg.split, model=cfg.model, num_envs=cfg.num_envs, rollout_steps=cfg.rollout_steps,
                      updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype, observe=cfg.observe,
-                     attention=cfg.attention)
+                     attention=cfg.attention, weight_grad=cfg.weight_grad)
     if not models.get(tc.model).trainable:
         raise UserError(f"model={cfg.model} has no training step to measure")
     ex = Experiment(tc)
@@ -111,6 +112,7 @@ def main(argv) -> int:
     out = {"device": jax.devices()[0].device_kind, "model": cfg.model, "num_envs": N, "rollout_steps": cfg.rollout_steps,
            "matmul_dtype": cfg.matmul_dtype, "observe": ("kernel" if E.use_kernel(ecfg) else "xla") if ecfg.observation is E.rows_observation else "-",
            "attention": ex.static.attention if ex.spec.name == "ssnet" and tc.self_attention else "-",
+           "weight_grad": cfg.weight_grad,
            "env_sps": round(N * cfg.env_steps_per_call / env_dt), "train_sps": round(train_sps),
            "compile_s": round(env_compile + train_compile, 2), "env_compile_s": round(env_compile, 2),
            "train_compile_s": round(train_compile, 2),

@@ -18,6 +18,7 @@ class TrainConfig:
     matmul_dtype: str = "bfloat16"  # of the LSTM's product (95% of the FLOPs): bfloat16 with float32 sums, or float32
     observe: str = "auto"  # how observations are built, same bits: kernel (CPU), xla, auto (kernel on 1 CPU device)
     attention: str = "auto"  # SSNet's self-attention: kernel (CPU), xla, auto (kernel on 1 CPU device from 64 envs); float32 rounding apart
+    weight_grad: str = "hoisted"  # the LSTM kernel's gradient: one product per update, or per_step (runs before it); float32 rounding apart
     partial_reward: bool = True
     partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
     seed: int = 0
@@ -60,7 +61,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 # Keys added after runs were recorded, with the value those runs used (their config.json lacks the key).
 LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "", "num_processes": 1,
-                   "attention": "xla"}
+                   "attention": "xla", "weight_grad": "per_step"}
 
 
 def from_saved(saved: dict) -> dict:
@@ -159,6 +160,12 @@ def validate(cfg):
         if cfg.matmul_dtype not in MATMUL_DTYPES:
             raise UserError(f"matmul_dtype={cfg.matmul_dtype!r}: must be one of {', '.join(MATMUL_DTYPES)}"
                             + closest(cfg.matmul_dtype, MATMUL_DTYPES))
+    if hasattr(cfg, "weight_grad"):
+        from zson_jax.learning import WEIGHT_GRADS
+
+        if cfg.weight_grad not in WEIGHT_GRADS:
+            raise UserError(f"weight_grad={cfg.weight_grad!r}: must be one of {', '.join(WEIGHT_GRADS)}"
+                            + closest(cfg.weight_grad, WEIGHT_GRADS))
     if hasattr(cfg, "observe"):
         from zson_jax.env import OBSERVE_IMPLS, EnvConfig, use_kernel
 

@@ -21,6 +21,7 @@ from flax import struct
 from zson_jax import env as E
 from zson_jax import models
 from zson_jax.actions import NUM_ACTIONS
+from zson_jax.models.layers import from_bits
 
 METRIC_KEYS = ("episodes", "successes", "spl", "length", "steps", "reward", "loss", "policy_loss", "value_loss",
                "entropy", "grad_norm", "updates")
@@ -39,6 +40,10 @@ class StaticConfig:
     attention: str = "xla"  # SSNet's self-attention: "xla" or the CPU "kernel" (models.layers.attend_kernel)
     max_grad_norm: float = 100.0
     updates_per_call: int = 10
+    # how the LSTM kernel's gradient is formed (WEIGHT_GRADS): "hoisted", one product over the rollout after the
+    # backward scan (faster), or "per_step", autodiff's T products accumulated inside it (runs recorded before
+    # the option); the two agree to float32 rounding (another order of the same sum)
+    weight_grad: str = "hoisted"
 
     @property
     def spec(self) -> models.ModelSpec:
@@ -81,6 +86,9 @@ class Runner:
     prev_probs: jax.Array  # (N, 6)
     key: jax.Array
     updates: jax.Array
+
+
+WEIGHT_GRADS = ("hoisted", "per_step")
 
 
 def optimizer(max_grad_norm):
@@ -140,6 +148,31 @@ def make_train(static: StaticConfig):
                                            rngs={"dropout": dropout_key} if train else None)
         return carry, logits, value, prev_probs
 
+    def tapped_policy(params, carry, obs, first, prev_probs, ctx, prepared, dropout_key, tap):
+        """`policy` with the LSTM taps of hoisted_weight_grads: also returns each LSTMCell's product input."""
+        carry, prev_probs = reset_where(first, (carry, prev_probs))
+        train = dropout_key is not None
+        (carry, logits, value), st = model.apply(
+            {"params": params["params"], "perturbations": tap}, carry, obs, prev_probs, ctx, prepared, train,
+            rngs={"dropout": dropout_key} if train else None, mutable=["intermediates"])
+        return carry, logits, value, prev_probs, st["intermediates"]
+
+    def zero_taps(params, r: Runner, ctx):
+        """For every LSTMCell of the model (found by an abstract call), zero gate taps (T, N, 4 hidden) and the
+        zero buffer its product inputs are kept in over the rollout, (K, T, N) in the dtype the cell keeps."""
+        def call(p):
+            prepared = model.apply(p, ctx, method="prepare")
+            return model.apply(p, r.carry, r.obs, r.prev_probs, ctx, prepared, mutable=["intermediates"])
+
+        _, st = jax.eval_shape(call, params)
+
+        def like(inter, p):  # "xh" of a cell -> its tap "z", (T, N, kernel columns)
+            return {("z" if k == "xh" else k): (jnp.zeros((T, N, p["kernel"].shape[1]), jnp.float32) if k == "xh"
+                                                else like(v, p[k])) for k, v in inter.items()}
+
+        bufs = jax.tree.map(lambda x: jnp.zeros((x.shape[1], T, x.shape[0]), x.dtype), st["intermediates"])
+        return like(st["intermediates"], params["params"]), bufs
+
     def init(key, hp: HParams, env_params: E.EnvParams) -> Runner:
         k_init, k_env, key = jax.random.split(key, 3)
         carry = spec.initial_carry(N)
@@ -153,18 +186,24 @@ def make_train(static: StaticConfig):
         env_params = env_params.replace(partial_reward_scale=hp.partial_reward_scale, partial_reward=hp.partial_reward)
         sg = jax.lax.stop_gradient
 
-        def rollout_loss(params):
+        def rollout_loss(params, taps):
             """The rollout itself is differentiated: its forward pass serves the loss (no second pass).
-            Gradients flow through the LSTM carry over the T steps, from the rollout's initial carry."""
+            Gradients flow through the LSTM carry over the T steps, from the rollout's initial carry.
+            taps: None, or the zero gate taps of hoisted_weight_grads (their gradient is the gate cotangent)."""
             ctx = env_params.extra
             prepared = model.apply(params, ctx, method="prepare")  # once per update, not per step
 
-            def env_step(c, _):
-                r, acc, tb = c
+            def env_step(c, xs):
+                r, acc, tb, bufs = c
+                tap, t = xs if xs is not None else (None, None)
                 key, k_act, k_env = jax.random.split(r.key, 3)
                 k_drop = jax.random.fold_in(k_act, 1) if spec.dropout else None
-                carry, logits, value, pp = policy(params, r.carry, r.obs, r.first, r.prev_probs, ctx, prepared,
-                                                  k_drop)
+                if tap is None:
+                    carry, logits, value, pp = policy(params, r.carry, r.obs, r.first, r.prev_probs, ctx, prepared,
+                                                      k_drop)
+                else:
+                    carry, logits, value, pp, xh = tapped_policy(params, r.carry, r.obs, r.first, r.prev_probs, ctx,
+                                                                 prepared, k_drop, tap)
                 action = jax.random.categorical(k_act, sg(logits))
                 probs = jax.nn.softmax(sg(logits))
                 env_state, obs, reward, done, info = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0, None))(
@@ -175,17 +214,21 @@ def make_train(static: StaticConfig):
                 tb = where_rows(trunc, (sg(carry), info["terminal_obs"], probs), tb)
                 tr = {"logits": logits, "value": value, "action": action, "reward": reward, "done": done,
                       "terminated": info["terminated"], "truncated": trunc}
+                if tap is not None:  # x_t^T into column block t: the rollout's (K, T x N) operand, no transpose after
+                    bufs = jax.tree.map(lambda b, x: jax.lax.dynamic_update_slice(b, sg(x).T[:, None], (0, t, 0)),
+                                        bufs, xh)
                 d = done.astype(jnp.float32)
                 acc = {"episodes": acc["episodes"] + d.sum(), "successes": acc["successes"] + info["success"].sum(),
                        "spl": acc["spl"] + (info["spl"] * d).sum(),
                        "length": acc["length"] + (info["length"] * d).sum(), "reward": acc["reward"] + reward.sum()}
                 r = r.replace(env_state=env_state, obs=obs, first=done, carry=carry, prev_probs=probs, key=key)
-                return (r, acc, tb), tr
+                return (r, acc, tb, bufs), tr
 
             zero = jnp.zeros((), jnp.float32)
             acc0 = {k: zero for k in ("episodes", "successes", "spl", "length", "reward")}
             tb0 = (runner.carry, runner.obs, runner.prev_probs)  # placeholders of the right shapes
-            (r, acc, tb), tr = jax.lax.scan(env_step, (runner, acc0, tb0), None, length=T)
+            xs = None if taps is None else (taps, jnp.arange(T))
+            (r, acc, tb, bufs), tr = jax.lax.scan(env_step, (runner, acc0, tb0, bufs0), xs, length=T)
             r = r.replace(carry=sg(r.carry))
             _, _, last_value, _ = policy(sg(params), r.carry, r.obs, r.first, r.prev_probs, ctx, sg(prepared))
             # One truncation per environment at most: T <= max_steps (checked in make_train).
@@ -196,9 +239,15 @@ def make_train(static: StaticConfig):
             adv, returns = sg(gae(tr["reward"], sg(values), next_values, tr["done"], hp.gamma, hp.gae_tau))
             loss, (pg, vl, entropy) = a2c_loss(tr["logits"], values, tr["action"], adv, returns, hp.value_coef,
                                                hp.entropy_coef)
-            return loss, (r, acc, pg, vl, entropy)
+            return loss, (r, acc, pg, vl, entropy, bufs)
 
-        (loss, (r, acc, pg, vl, ent)), grads = jax.value_and_grad(rollout_loss, has_aux=True)(runner.params)
+        taps, bufs0 = None, None
+        if static.weight_grad == "hoisted":
+            taps, bufs0 = zero_taps(runner.params, runner, env_params.extra)
+        (loss, (r, acc, pg, vl, ent, xh)), (grads, dz) = jax.value_and_grad(rollout_loss, (0, 1), has_aux=True)(
+            runner.params, taps)
+        if taps is not None:
+            grads = {**grads, "params": hoisted_weight_grads(grads["params"], xh, dz)}
         updates, opt_state = tx.update(grads, runner.opt_state, runner.params)
         params = optax.apply_updates(runner.params, jax.tree.map(lambda u: -hp.lr * u, updates))
         r = r.replace(params=params, opt_state=opt_state, updates=runner.updates + 1)
@@ -222,6 +271,26 @@ def make_train(static: StaticConfig):
         return chunk(runner, hp, env_params, num_updates)
 
     return init, update, chunk, train, model
+
+
+def hoisted_weight_grads(grads, xh, dz):
+    """Add each LSTMCell's kernel gradient, sum_t [x_t, h_t]^T dz_t, as one product over the T x N rows of the
+    rollout: xh (K, T, N) as the cell kept it (bfloat16 bits in the bfloat16 model), dz the gate cotangent
+    (T, N, 4H), rounded to bfloat16 there as bf16_matmul's backward rounds it; sums in float32."""
+    out = dict(grads)
+    for k, sub in dz.items():
+        if k != "z":
+            out[k] = hoisted_weight_grads(grads[k], xh[k], sub)
+            continue
+        (x,) = xh["xh"]
+        # (K, TN) left operand as kept, no transpose for XLA to fold into the product: XLA:CPU runs a bfloat16
+        # product contracted over the left operand's major axis in float32 (models.layers.bf16_matmul)
+        xt, g = x.reshape(x.shape[0], -1), sub.reshape(-1, sub.shape[-1])
+        if x.dtype == jnp.uint16:
+            xt, g = from_bits(xt), g.astype(jnp.bfloat16)
+        out["kernel"] = grads["kernel"] + jax.lax.dot_general(xt, g, (((1,), (0,)), ((), ())),
+                                                              preferred_element_type=jnp.float32)
+    return out
 
 
 def model_env(env_cfg: E.EnvConfig, spec: models.ModelSpec) -> E.EnvConfig:

@@ -28,7 +28,7 @@ def static_config(cfg: TrainConfig, env_cfg: E.EnvConfig) -> Lr.StaticConfig:
     return Lr.StaticConfig(env=env_cfg, model=cfg.model, num_envs=cfg.num_envs, rollout_steps=cfg.rollout_steps,
                            self_attention=cfg.self_attention, max_grad_norm=cfg.max_grad_norm,
                            updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype,
-                           attention=attention_impl(cfg))
+                           attention=attention_impl(cfg), weight_grad=cfg.weight_grad)
 
 
 AUTO_ATTENTION_KERNEL_FROM = 64  # environments: train_sps 0.8x of XLA's at 16, 1.3x at 64 (docs/performance.md)

@@ -44,6 +44,16 @@ def _bf16_matmul_bwd(res, g):
 bf16_matmul.defvjp(_bf16_matmul_fwd, _bf16_matmul_bwd)
 
 
+def as_bits(x):
+    """A bfloat16 array as its uint16 bits: XLA:CPU moves (stacks, slices, transposes) bfloat16 arrays through
+    float32, converting the whole array at every step of a scan; the bits move as they are."""
+    return jax.lax.bitcast_convert_type(x, jnp.uint16)
+
+
+def from_bits(x):
+    return jax.lax.bitcast_convert_type(x, jnp.bfloat16)
+
+
 def torch_uniform(fan_in):
     """PyTorch's default LSTMCell init, U(-1/sqrt(hidden), 1/sqrt(hidden)), as in the released model."""
     def init(key, shape, dtype=jnp.float32):
@@ -161,7 +171,16 @@ class LSTMCell(nn.Module):
         kernel = self.param("kernel", torch_uniform(self.hidden), (x.shape[-1] + self.hidden, 4 * self.hidden))
         bias = self.param("bias", nn.initializers.zeros, (4 * self.hidden,))  # SAVN zero-fills LSTM biases
         xh = jnp.concatenate([x, h], -1)
+        # The trainer's hoisted weight gradient (learning.hoisted_weight_grads) keeps the product's input (no-op
+        # unless "intermediates" is mutable) and passes a zero tap "z" whose gradient is the gate cotangent; with
+        # the tap the kernel takes no gradient here: its gradient is one product over the whole rollout instead of
+        # T products and T accumulations in the backward scan.
+        self.sow("intermediates", "xh", as_bits(xh.astype(jnp.bfloat16)) if self.matmul_dtype == "bfloat16" else xh)
+        if self.has_variable("perturbations", "z"):
+            kernel = jax.lax.stop_gradient(kernel)
         z = (bf16_matmul(xh, kernel) if self.matmul_dtype == "bfloat16" else xh @ kernel) + bias
+        if self.has_variable("perturbations", "z"):
+            z = z + self.get_variable("perturbations", "z")
         i, f, g, o = jnp.split(z, 4, axis=-1)
         c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
         h = jax.nn.sigmoid(o) * jnp.tanh(c)
