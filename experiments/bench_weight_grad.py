@@ -1,5 +1,5 @@
 """weight_grad=hoisted against per_step, timed in one process: `python experiments/bench_weight_grad.py
-[16x5x40xxla ...]` (each argument num_envs x rollout_steps x updates per call x attention), one compiled chunk
+[16x5x40:xla ...]` (each argument num_envs x rollout_steps x updates per call : attention), one compiled chunk
 per path, called alternately, median of 5 calls each. Figures quoted in docs/performance.md."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from zson_jax import learning as Lr
 from zson_jax.scenes import load_bank
 from zson_jax.vocab import parse_split
 
-DEFAULT = ["16x5x40xxla", "48x5x20xxla", "256x20x3xkernel", "1024x20x1xkernel"]
+DEFAULT = ["16x5x40:xla", "48x5x20:xla", "256x20x3:kernel", "1024x20x1:kernel"]
 
 
 def main(argv):
@@ -24,7 +24,8 @@ def main(argv):
     ep = E.make_params(bank, split)
     ecfg = E.EnvConfig(num_rows=len(split.rows))
     for arg in argv or DEFAULT:
-        n, t, u, att = arg.split("x")
+        shape, att = arg.split(":")
+        n, t, u = shape.split("x")
         n, t, u = int(n), int(t), int(u)
         calls = {}
         for wg in Lr.WEIGHT_GRADS:
