@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections import OrderedDict
 from typing import Callable
 
 import jax
@@ -31,6 +30,7 @@ from zson_jax import kernels
 from zson_jax.embeddings import cosine_matrix
 from zson_jax.errors import UserError
 from zson_jax.actions import DONE
+from zson_jax.recent import Recent
 from zson_jax.scenes import NUM_ROT, SceneBank, pose_index
 from zson_jax.vocab import ROOM_TYPES, TARGETS, Split
 
@@ -87,8 +87,7 @@ class EnvState:
     rewarded: jax.Array  # uint32 bitmask of the target's parent classes already rewarded (hierarchical reward)
 
 
-_PARAMS: OrderedDict = OrderedDict()  # the last few (bank, split, ...) arrays of this process, most recent last
-_PARAMS_KEEP = 4
+_PARAMS = Recent(4)  # the last few (bank, split, ...) arrays of this process
 
 
 def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_path=None, train=True,
@@ -101,10 +100,7 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
            _file_key(package))
     hit = _PARAMS.get(key)
     if hit is None or hit[0] is not bank:  # the bank itself is kept in the entry, so its id is not reused
-        hit = _PARAMS[key] = (bank, _build_params(bank, split, glove_path, train, tables, package))
-        while len(_PARAMS) > _PARAMS_KEEP:
-            _PARAMS.popitem(last=False)
-    _PARAMS.move_to_end(key)
+        hit = _PARAMS.put(key, (bank, _build_params(bank, split, glove_path, train, tables, package)))
     return hit[1].replace(partial_reward_scale=jnp.asarray(partial_reward_scale, jnp.float32),
                           partial_reward=jnp.asarray(partial_reward, bool))
 

@@ -28,6 +28,7 @@ from zson_jax import geometry as geo
 from zson_jax.actions import NUM_ACTIONS
 from zson_jax.errors import UserError, closest
 from zson_jax.ithor import GRID, RawScene, package_path, read_package
+from zson_jax.recent import Recent
 from zson_jax.vocab import (ALL_SCENES, MAX_TARGETS_PER_ROOM, ROOM_TYPES, TARGET_INDEX, TARGETS, TARGETS_BY_ROOM,
                             VOCAB, vocab_class)
 
@@ -385,7 +386,7 @@ def build_bank(raw: dict[str, RawScene], scenes=None):
 
 
 _FIELDS = [f for f in SceneBank.__dataclass_fields__]
-_LOADED: dict[tuple, tuple] = {}  # (package, cache file and its stat) -> (bank, info): one read per process
+_LOADED = Recent(4)  # (package, cache file and its stat) -> (bank, info): one read per process
 
 
 def load_bank(package: str | Path | None = None, use_cache: bool = True, verbose: bool = False):
@@ -405,9 +406,7 @@ def load_bank(package: str | Path | None = None, use_cache: bool = True, verbose
     for f in _FIELDS:
         getattr(bank, f).flags.writeable = False  # shared by every experiment of the process: read-only
     if (mk := _memo_key(package, path)) is not None:
-        _LOADED[mk] = (bank, info)
-        while len(_LOADED) > 4:  # a process that reads many scene files keeps the last few
-            _LOADED.pop(next(iter(_LOADED)))
+        _LOADED.put(mk, (bank, info))
     return bank, dict(info)
 
 

@@ -1,0 +1,27 @@
+"""A bounded per-process memo: what a process builds again and again (the experiments of a sweep, the tests)
+is built once, and a process that builds many keeps only the last few."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+
+class Recent:
+    """The last `keep` values by key; the least recently used is dropped first."""
+
+    def __init__(self, keep: int):
+        self.keep = keep
+        self._items: OrderedDict = OrderedDict()
+
+    def get(self, key):
+        if key not in self._items:
+            return None
+        self._items.move_to_end(key)
+        return self._items[key]
+
+    def put(self, key, value):
+        self._items[key] = value
+        self._items.move_to_end(key)
+        while len(self._items) > self.keep:
+            self._items.popitem(last=False)
+        return value
