@@ -304,3 +304,22 @@ def test_scenes_import_trains_and_evaluates_on_own_houses(bank, tmp_path):
     assert_user_error(call("zson_jax.scenes.__main__", "import", *args),
                       f"malformed scene metadata {objects / 'HouseE.json'}: object 0 lacks objectId, objectType or "
                       "axisAlignedBoundingBox")
+
+
+def test_progress_lines_in_a_log(monkeypatch, capsys):
+    """Without a terminal (nohup, a batch job) the progress bar is a line per interval: episodes done, the
+    postfix, elapsed time and what is left at the last interval's rate, the resumed episodes not counted in it."""
+    from zson_jax import loop
+
+    clock = iter([0.0, 0.0, 10.0, 70.0, 130.0, 135.0])
+    monkeypatch.setattr(loop.time, "perf_counter", lambda: next(clock))
+    bar = loop.LogProgress(total=10_000, initial=0)
+    bar.update(4_000)  # what the resumed members had done (t=0): the rate's baseline
+    bar.set_postfix(sps="4,200")
+    bar.update(100)  # t=10: inside the interval, no line
+    bar.update(500)  # t=70: 600 episodes in 70 s since the baseline
+    bar.update(600)  # t=130: 600 in 60 s -> 5,200 left at 10 episodes/s
+    bar.close()  # t=135: nothing new since the last line
+    lines = capsys.readouterr().err.splitlines()
+    assert lines == ["progress: 4,600 / 10,000 episodes (46.0%), sps 4,200, 0:01:10 elapsed, about 0:10:30 left",
+                     "progress: 5,200 / 10,000 episodes (52.0%), sps 4,200, 0:02:10 elapsed, about 0:08:00 left"]

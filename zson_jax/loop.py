@@ -144,6 +144,57 @@ def _stack(trees):
     return jax.tree.map(lambda *x: jnp.stack(x), *trees)
 
 
+def progress_bar(total: int, initial: int = 0):
+    """tqdm on a terminal; elsewhere (nohup, a batch job's log) a plain line every LogProgress.EVERY seconds."""
+    if sys.stderr.isatty():
+        from tqdm import tqdm
+
+        return tqdm(total=total, initial=initial, unit="ep", dynamic_ncols=True)
+    return LogProgress(total, initial)
+
+
+class LogProgress:
+    """The progress bar's figures as a line per interval (tqdm's subset that the loops use): episodes done,
+    the postfix (env steps/s), elapsed time and the time left at the last interval's rate."""
+
+    EVERY = 60.0
+
+    def __init__(self, total: int, initial: int = 0):
+        self.total, self.n, self.postfix = total, initial, ""
+        self.t0 = self.t_last = time.perf_counter()
+        self.n_last = initial
+        self.started = False
+
+    def update(self, k: int):
+        self.n += k
+        if not self.started:  # the first update may be what resumed members had done: not this run's rate
+            self.started, self.n_last, self.t_last = True, self.n, time.perf_counter()
+            return
+        now = time.perf_counter()
+        if now - self.t_last >= self.EVERY:
+            self._line(now)
+
+    def set_postfix(self, refresh=False, **kw):
+        self.postfix = ", ".join(f"{k} {v}" for k, v in kw.items())
+
+    def close(self):
+        if self.n != self.n_last:
+            self._line(time.perf_counter())
+
+    def _line(self, now: float):
+        rate = (self.n - self.n_last) / max(now - self.t_last, 1e-9)
+        left = f", about {_hms((self.total - self.n) / rate)} left" if rate > 0 and self.n < self.total else ""
+        post = f", {self.postfix}" if self.postfix else ""
+        print(f"progress: {self.n:,} / {self.total:,} episodes ({100 * self.n / max(self.total, 1):.1f}%){post}, "
+              f"{_hms(now - self.t0)} elapsed{left}", file=sys.stderr, flush=True)
+        self.n_last, self.t_last = self.n, now
+
+
+def _hms(seconds: float) -> str:
+    s = int(seconds)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
 def _finite(m, params, vmapped):
     """Per member: the chunk's loss and gradient norm and all parameters finite."""
     ok = np.isfinite(np.asarray(m["loss"])) & np.isfinite(np.asarray(m["grad_norm"]))
@@ -186,10 +237,7 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
 
     own_bar = bar is None
     if own_bar:
-        from tqdm import tqdm
-
-        bar = tqdm(total=sum(mb.cfg.total_episodes for mb in members), initial=progress(), unit="ep",
-                   dynamic_ncols=True, disable=None)
+        bar = progress_bar(sum(mb.cfg.total_episodes for mb in members), initial=progress())
     else:
         bar.update(progress())  # what the resumed members had done
     seen = progress()

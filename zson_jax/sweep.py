@@ -153,7 +153,7 @@ def check_resume(out: Path, members: list[Member], resume: bool):
 
 
 def run(argv: list[str]) -> int:
-    from zson_jax.loop import check_memory, compile_program, train
+    from zson_jax.loop import check_memory, compile_program, progress_bar, train
     from zson_jax.run import Experiment, atomic_write, check_out_dir, check_writable, prepare_out_dir, writable
     from zson_jax.scenes import load_bank
     from zson_jax.timing import matmul_gflops
@@ -192,9 +192,7 @@ def run(argv: list[str]) -> int:
                              "memory_bytes": p.memory_bytes} for grp, p in zip(groups, progs)]}
     atomic_write(out / "sweep.json", json.dumps(listing, indent=1))
 
-    from tqdm import tqdm
-
-    bar = tqdm(total=sum(mb.cfg.total_episodes for mb in members), unit="ep", dynamic_ncols=True, disable=None)
+    bar = progress_bar(sum(mb.cfg.total_episodes for mb in members))
     rows, failed = {}, []
     for group, prog in zip(groups, progs):
         res = train(prog, [Path(mb.cfg.out_dir) for mb in group], bar=bar)
