@@ -95,7 +95,9 @@ def test_two_processes_killed_resumed_equal_two_devices(tmp_path):
     d = tmp_path / "two"
     procs = launch([*TINY, "total_episodes=60", "peer_timeout=10", f"out_dir={d}"], free_port())
     deadline = time.time() + 240
-    while time.time() < deadline and not any(c.name.isdigit() for c in (d / "checkpoints").glob("*")):
+    # a finished checkpoint (orbax's commit marker): a step directory alone may still be written by the peers
+    while time.time() < deadline and not any(c.name.isdigit() and (c / "commit_success.txt").exists()
+                                             for c in (d / "checkpoints").glob("*")):
         time.sleep(0.05)
     procs[1].send_signal(signal.SIGKILL)
     t0 = time.time()

@@ -82,3 +82,52 @@ def test_step_refuses_a_prng_key_for_its_reset_words(world):
         step(p, state, jnp.int32(0), jax.random.PRNGKey(1))
     with pytest.raises(TypeError, match="reset words"):
         step(p, state, jnp.int32(0), jnp.zeros(E.RESET_WORDS, jnp.int32))
+
+
+def hidden_view_cs(ref, pose, target, own_row):
+    """view_cs with the target's own row counting CS 0: what an episode with its row hidden may earn."""
+    rows, cos = ref
+    return max(float(cos[k, target]) if k >= 0 and k != own_row else 0.0 for k in rows[pose])
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2 ** 31 - 1), actions=st.lists(st.integers(0, 5), min_size=1, max_size=70))
+def test_hidden_target_episodes(world, seed, actions):
+    """hide_target=1: every episode hides its target's own row: the observation is the plain one with that row
+    zeroed (features and CS), and its own sightings earn no partial reward; success is unchanged."""
+    b, p, reset, step, observe, ref = world
+    p = p.replace(hide_target=jnp.float32(1.0))
+    own_rows = np.asarray(p.target_row)
+    key = jax.random.PRNGKey(seed)
+    state, obs = reset(p, key)
+    success_bits, next_pose = np.asarray(b.success), np.asarray(b.next_pose)
+    for i, a in enumerate(actions):
+        prev = jax.device_get(state)
+        own = own_rows[int(prev.target)]
+        assert bool(prev.hidden) and own >= 0  # training targets are seen: their row exists
+        plain = np.asarray(observe(p, state.pose, state.target)).copy()
+        plain[own] = 0.0
+        np.testing.assert_array_equal(np.asarray(obs), plain)
+        words = E.random_words(jax.random.fold_in(key, i), (E.RESET_WORDS,))
+        state, obs, reward, done, info = step(p, state, jnp.int32(a), words)
+        visible = bool((success_bits[int(prev.pose)] >> int(prev.target)) & 1)
+        assert bool(info["success"]) == (a == 5 and visible)
+        cs = hidden_view_cs(ref, int(next_pose[int(prev.pose), a]), int(prev.target), own)
+        if a != 5 and cs > float(prev.cs_max):
+            assert float(reward) == pytest.approx(SCALE * cs, abs=1e-6)
+        elif a != 5:
+            assert float(reward) == pytest.approx(-0.01)
+
+
+def test_hide_target_share_leaves_the_draws_alone(world):
+    """hide_target=p hides about a share p of the episodes, drawn from the reset words without new randomness:
+    every other field of the drawn episodes is what hide_target=0 draws."""
+    b, p, *_ = world
+    cfg = E.EnvConfig(num_rows=93, max_steps=MAX_STEPS)
+    draw = jax.jit(jax.vmap(lambda p, w: E.reset_from_words(cfg, p, w)[0], in_axes=(None, 0)))
+    words = E.reset_words(jax.random.PRNGKey(7), 4000)
+    plain = jax.device_get(draw(p, words))
+    some = jax.device_get(draw(p.replace(hide_target=jnp.float32(0.3)), words))
+    assert not plain.hidden.any() and 0.27 < some.hidden.mean() < 0.33
+    for f in ("pose", "scene", "slot", "target", "t", "max_steps", "cs_max", "L", "rewarded"):
+        np.testing.assert_array_equal(getattr(plain, f), getattr(some, f))

@@ -101,6 +101,14 @@ def target_params(ex, name: str, keep_row: bool, raw_scenes: dict, scenes: str =
                     cos_t=np.concatenate([np.asarray(p.cos_t), cos[None]], 0),
                     obs_template=np.concatenate([template, new_template], 0),
                     cs_max=np.concatenate([cs_max, new_cs[:, None]], 1))
+    # the arrays of hidden-target training episodes, one entry more so that every per-target table has NEW
+    own = rows.index(c) if c in rows else -1
+    cos_hidden = cos.copy()
+    if own >= 0:
+        cos_hidden[own] = 0.0
+    hidden_cs = view_cs_max(np.asarray(p.row_of_vocab)[det_class], cos_hidden[:, None])[:, 0]
+    out = out.replace(target_row=np.concatenate([np.asarray(p.target_row), [own]]).astype(np.int32),
+                      cs_max_hidden=np.concatenate([np.asarray(p.cs_max_hidden), hidden_cs[:, None]], 1))
     out = out.replace(extra=extend_extra(dict(p.extra), vec))
     if c in rows and not keep_row:  # the class is never detected: its row reads [0, 0, 0, 0, CS] everywhere
         r = rows.index(c)

@@ -21,6 +21,7 @@ class TrainConfig:
     weight_grad: str = "hoisted"  # the LSTM kernel's gradient: one product per update, or per_step (runs before it); float32 rounding apart
     partial_reward: bool = True
     partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
+    hide_target: float = 0.0  # share of training episodes whose target's own row is hidden (SSNet; beyond the paper)
     seed: int = 0
     # the recipe (docs/training.md, "Choosing the recipe"): 16 environments x 5 steps at lr 1e-3
     num_envs: int = 16
@@ -160,6 +161,11 @@ def validate(cfg):
         if cfg.matmul_dtype not in MATMUL_DTYPES:
             raise UserError(f"matmul_dtype={cfg.matmul_dtype!r}: must be one of {', '.join(MATMUL_DTYPES)}"
                             + closest(cfg.matmul_dtype, MATMUL_DTYPES))
+    if getattr(cfg, "hide_target", 0.0) != 0.0:
+        if not 0.0 <= cfg.hide_target <= 1.0:
+            raise UserError(f"hide_target={cfg.hide_target}: a share of the training episodes, from 0 to 1")
+        if getattr(cfg, "model", "ssnet") != "ssnet":
+            raise UserError(f"hide_target is SSNet's (its rows input and partial reward); model={cfg.model}")
     if hasattr(cfg, "weight_grad"):
         from zson_jax.learning import WEIGHT_GRADS
 

@@ -32,7 +32,7 @@ from zson_jax.errors import UserError
 from zson_jax.actions import DONE
 from zson_jax.recent import Recent
 from zson_jax.scenes import NUM_ROT, SceneBank, pose_index
-from zson_jax.vocab import ROOM_TYPES, TARGETS, Split
+from zson_jax.vocab import ROOM_TYPES, TARGETS, VOCAB_INDEX, Split
 
 OBSERVE_IMPLS = ("auto", "kernel", "xla")
 STEP_PENALTY = -0.01
@@ -64,6 +64,8 @@ class EnvParams:
     det_feat: jax.Array  # (D, 4) [1, xc, yc, area]
     obs_template: jax.Array  # (22, num_rows, 5) an observation that sees nothing: zeros, CS in column 4
     cs_max: jax.Array  # (N, 22) largest cosine similarity to each target among the kept rows visible at a pose
+    cs_max_hidden: jax.Array  # (N, 22) the same without the target's own row (an episode with its row hidden)
+    target_row: jax.Array  # (22,) int32: the input row of each target's own class, -1 where removed (unseen)
     room_scenes: jax.Array  # (4, 20) training scenes of each room type usable for training, padded
     room_num_scenes: jax.Array  # (4,)
     room_ids: jax.Array  # (4,) the room types with training scenes, padded (an imported scene set may lack some)
@@ -71,6 +73,7 @@ class EnvParams:
     slot_ok: jax.Array  # (S, 6) bool: slot is a seen target whose success is reachable
     partial_reward_scale: jax.Array  # () float, traced so that sweeps can vary it
     partial_reward: jax.Array  # () bool, traced: the ablation without the partial reward shares the program
+    hide_target: jax.Array  # () float, traced: the share of training episodes whose target row is hidden
     extra: dict = struct.field(default_factory=dict)  # per-split tables of one model (ModelSpec.tables)
 
 
@@ -85,6 +88,7 @@ class EnvState:
     cs_max: jax.Array
     L: jax.Array  # shortest path from the start pose (poses, Done included)
     rewarded: jax.Array  # uint32 bitmask of the target's parent classes already rewarded (hierarchical reward)
+    hidden: jax.Array  # bool: the target's own row is hidden in this episode (EnvParams.hide_target)
 
 
 _PARAMS = Recent(4)  # the last few (bank, split, ...) arrays of this process
@@ -153,17 +157,25 @@ def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, pack
     obs_template[:, :, 4] = cos.T
     # The partial reward's CS_max of a pose's view, per target (Algorithm 1): a lookup instead of K gathers.
     cs_max = view_cs_max(row_of_vocab[det_class], cos)
+    # An episode with its target's row hidden sees that row as nothing, so its own sightings earn nothing.
+    target_row = row_of_vocab[[VOCAB_INDEX[t] for t in TARGETS]].astype(np.int32)
+    cos_hidden = cos.copy()
+    own = np.flatnonzero(target_row >= 0)
+    cos_hidden[target_row[own], own] = 0.0
+    cs_max_hidden = view_cs_max(row_of_vocab[det_class], cos_hidden)
     dev = lambda x: jnp.asarray(x)  # noqa: E731
     return EnvParams(bank=jax.tree.map(jnp.asarray, bank), cos=dev(cos), cos_t=dev(np.ascontiguousarray(cos.T)),
                      row_of_vocab=dev(row_of_vocab), row_slot=dev(row_slot), slot_feat=dev(slot_feat),
                      det_offset=dev(det_offset), det_row=dev(det_row), det_feat=dev(det_feat),
                      obs_template=dev(obs_template),
-                     cs_max=dev(cs_max), room_scenes=dev(room_scenes),
+                     cs_max=dev(cs_max), cs_max_hidden=dev(cs_max_hidden), target_row=dev(target_row),
+                     room_scenes=dev(room_scenes),
                      room_num_scenes=dev(counts), slot_ok=dev(slot_ok),
                      room_ids=dev(np.pad(np.flatnonzero(counts), (0, len(ROOM_TYPES) - int((counts > 0).sum())))
                                   .astype(np.int32)),
                      num_rooms=dev(np.int32((counts > 0).sum())),
                      partial_reward_scale=jnp.asarray(1.0, jnp.float32), partial_reward=jnp.asarray(True),
+                     hide_target=jnp.asarray(0.0, jnp.float32),
                      extra=jax.tree.map(jnp.asarray, tables(bank, split, glove_path, package)) if tables else {})
 
 
@@ -213,21 +225,33 @@ def rows_observation(cfg: EnvConfig, params: EnvParams, pose, target):
     return observe(params, pose, target, use_kernel(cfg))
 
 
-def visible_cs_max(params: EnvParams, pose, target):
-    """The largest cosine similarity to the target among the visible vocabulary rows (0 if none)."""
-    return params.cs_max[pose, target]
+def visible_cs_max(params: EnvParams, pose, target, hidden=False):
+    """The largest cosine similarity to the target among the visible vocabulary rows (0 if none); `hidden`:
+    without the target's own row."""
+    return jnp.where(hidden, params.cs_max_hidden[pose, target], params.cs_max[pose, target])
 
 
 def semantic_reward(params: EnvParams, state: EnvState, nxt):
     """Algorithm 1's partial reward: a visible row whose CS to the target beats the episode's CS_max gives
     scale * CS and raises CS_max. Returns (gain, reward where gain, the state after a gain)."""
-    cs = visible_cs_max(params, nxt, state.target)
+    cs = visible_cs_max(params, nxt, state.target, state.hidden)
     gain = cs > state.cs_max
     return gain, params.partial_reward_scale * cs, state.replace(cs_max=jnp.where(gain, cs, state.cs_max))
 
 
 def _observation(cfg: EnvConfig):
     return cfg.observation or rows_observation
+
+
+def observe_state(cfg: EnvConfig, params: EnvParams, state: EnvState):
+    """What the agent sees in `state`: the config's observation; for row observations, the target's own row
+    zeroed (features and CS) in an episode whose target is hidden, as an unseen target's row is absent."""
+    fn = _observation(cfg)
+    obs = fn(cfg, params, state.pose, state.target)
+    if fn is not rows_observation:
+        return obs
+    own = (jnp.arange(obs.shape[0]) == params.target_row[state.target]) & state.hidden
+    return jnp.where(own[:, None], 0.0, obs)
 
 
 def target_visible(params: EnvParams, pose, target):
@@ -238,7 +262,8 @@ def start_state(params: EnvParams, scene, slot, pos, rot, max_steps):
     pose = params.bank.pose_offset[scene] + pose_index(pos, rot, 0)
     return EnvState(pose=pose, scene=scene, slot=slot, target=params.bank.target_id[scene, slot],
                     t=jnp.zeros((), jnp.int32), max_steps=jnp.asarray(max_steps, jnp.int32),
-                    cs_max=jnp.zeros((), jnp.float32), L=params.bank.L[pose, slot], rewarded=jnp.zeros((), jnp.uint32))
+                    cs_max=jnp.zeros((), jnp.float32), L=params.bank.L[pose, slot], rewarded=jnp.zeros((), jnp.uint32),
+                    hidden=jnp.zeros((), bool))
 
 
 def uniform_index(word, n):
@@ -295,8 +320,11 @@ def reset_from_words(cfg: EnvConfig, params: EnvParams, w):
     nth = uniform_index(w[2], ok.sum())  # the nth usable target slot
     slot = jnp.argmax(ok & (jnp.cumsum(ok) == nth + 1))
     pos = uniform_index(w[3], params.bank.num_positions[scene])
-    state = start_state(params, scene, slot, pos, rot, cfg.max_steps)
-    return state, _observation(cfg)(cfg, params, state.pose, state.target)
+    # hidden from a hash of two words the draws above use: no further randomness, so that hide_target=0
+    # leaves every episode as it was
+    hidden = (_mix32(w[1] ^ w[3]) >> 8).astype(jnp.float32) * (1.0 / (1 << 24)) < params.hide_target
+    state = start_state(params, scene, slot, pos, rot, cfg.max_steps).replace(hidden=hidden)
+    return state, observe_state(cfg, params, state)
 
 
 def transition(cfg: EnvConfig, params: EnvParams, state: EnvState, action):
@@ -326,10 +354,9 @@ def step(cfg: EnvConfig, params: EnvParams, state: EnvState, action, words, term
     done = terminated | truncated
     fresh, _ = reset_from_words(cfg, params, words)
     state_out = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, new)
-    obs_fn = _observation(cfg)
-    obs = obs_fn(cfg, params, state_out.pose, state_out.target)
+    obs = observe_state(cfg, params, state_out)
     info = {"terminated": terminated, "truncated": truncated, "success": success, "length": new.t,
             "L": new.L, "spl": jnp.where(success, new.L / jnp.maximum(new.L, new.t), 0.0)}
     if terminal_obs:
-        info["terminal_obs"] = obs_fn(cfg, params, new.pose, new.target)
+        info["terminal_obs"] = observe_state(cfg, params, new)
     return state_out, obs, reward, done, info

@@ -66,13 +66,19 @@ class HParams:
     gae_tau: jax.Array
     partial_reward_scale: jax.Array
     partial_reward: jax.Array  # () bool
+    hide_target: jax.Array  # () share of training episodes whose target's own row is hidden (env.observe_state)
 
     @classmethod
     def make(cls, lr=7e-4, entropy_coef=0.01, value_coef=0.5, gamma=0.99, gae_tau=1.0, partial_reward_scale=1.0,
-             partial_reward=True):
+             partial_reward=True, hide_target=0.0):
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(f(lr), f(entropy_coef), f(value_coef), f(gamma), f(gae_tau), f(partial_reward_scale),
-                   jnp.asarray(partial_reward, bool))
+                   jnp.asarray(partial_reward, bool), f(hide_target))
+
+    def on(self, env_params: E.EnvParams) -> E.EnvParams:
+        """The environment arrays with the traced settings of the environment."""
+        return env_params.replace(partial_reward_scale=self.partial_reward_scale,
+                                  partial_reward=self.partial_reward, hide_target=self.hide_target)
 
 
 @struct.dataclass
@@ -176,6 +182,7 @@ def make_train(static: StaticConfig):
     def init(key, hp: HParams, env_params: E.EnvParams) -> Runner:
         k_init, k_env, key = jax.random.split(key, 3)
         carry = spec.initial_carry(N)
+        env_params = hp.on(env_params)
         env_state, obs = jax.vmap(E.reset, in_axes=(None, None, 0))(ecfg, env_params, jax.random.split(k_env, N))
         params = model.init(k_init, carry, obs, jnp.zeros((N, NUM_ACTIONS)), env_params.extra)
         return Runner(params=params, opt_state=tx.init(params), env_state=env_state, obs=obs,
@@ -183,7 +190,7 @@ def make_train(static: StaticConfig):
                       updates=jnp.zeros((), jnp.int32))
 
     def update(runner: Runner, hp: HParams, env_params: E.EnvParams):
-        env_params = env_params.replace(partial_reward_scale=hp.partial_reward_scale, partial_reward=hp.partial_reward)
+        env_params = hp.on(env_params)
         sg = jax.lax.stop_gradient
 
         def rollout_loss(params, taps):

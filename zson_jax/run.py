@@ -66,7 +66,7 @@ def sharded(cfg: TrainConfig) -> bool:
 
 def hparams(cfg: TrainConfig) -> Lr.HParams:
     return Lr.HParams.make(cfg.lr, cfg.entropy_coef, cfg.value_coef, cfg.gamma, cfg.gae_tau, cfg.partial_reward_scale,
-                           cfg.partial_reward)
+                           cfg.partial_reward, cfg.hide_target)
 
 
 class Experiment:
@@ -153,14 +153,45 @@ class Checkpoints:
                 return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
             return jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype)
 
-        abstract = jax.tree.map(spec, target)
         try:
-            tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(abstract))
+            tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(jax.tree.map(spec, target)))
         except Exception as e:  # orbax raises several types for mismatched or damaged trees
-            raise UserError(f"checkpoint {step} cannot be restored into this config ({type(e).__name__}: "
-                            f"{str(e).splitlines()[0][:160]})")
+            try:  # a checkpoint from before a field was added: the field takes the template's value
+                older = _without(target, ADDED_FIELDS)
+                tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(jax.tree.map(spec, older)))
+                tree = _with(tree, target, ADDED_FIELDS)
+            except Exception:
+                raise UserError(f"checkpoint {step} cannot be restored into this config ({type(e).__name__}: "
+                                f"{str(e).splitlines()[0][:160]})") from None
         runner = serialization.from_state_dict(template_runner, tree["runner"])
         return step, runner, {k: v.item() for k, v in tree["host"].items()}
+
+
+# Fields added to the checkpointed state since runs were recorded (paths in its state dict), each restored from
+# the template where a checkpoint lacks it: env_state.hidden (hide_target), False in every run before it.
+ADDED_FIELDS = (("runner", "env_state", "hidden"),)
+
+
+def _without(tree: dict, paths) -> dict:
+    out = dict(tree)
+    for path in paths:
+        node = out
+        for k in path[:-1]:
+            node[k] = dict(node[k])
+            node = node[k]
+        node.pop(path[-1], None)
+    return out
+
+
+def _with(tree: dict, template: dict, paths) -> dict:
+    out = dict(tree)
+    for path in paths:
+        node, src = out, template
+        for k in path[:-1]:
+            node[k] = dict(node[k])
+            node, src = node[k], src[k]
+        node[path[-1]] = src[path[-1]]
+    return out
 
 
 def load_run(run_dir: Path, checkpoint: int = -1):
