@@ -193,10 +193,11 @@ def make_train(static: StaticConfig):
         env_params = hp.on(env_params)
         sg = jax.lax.stop_gradient
 
-        def rollout_loss(params, taps):
+        def rollout_loss(params, taps, bufs0):
             """The rollout itself is differentiated: its forward pass serves the loss (no second pass).
             Gradients flow through the LSTM carry over the T steps, from the rollout's initial carry.
-            taps: None, or the zero gate taps of hoisted_weight_grads (their gradient is the gate cotangent)."""
+            taps, bufs0: None, or the zero gate taps of hoisted_weight_grads (their gradient is the gate cotangent)
+            and the buffers that keep the LSTM product's inputs (zero_taps)."""
             ctx = env_params.extra
             prepared = model.apply(params, ctx, method="prepare")  # once per update, not per step
 
@@ -252,7 +253,7 @@ def make_train(static: StaticConfig):
         if static.weight_grad == "hoisted":
             taps, bufs0 = zero_taps(runner.params, runner, env_params.extra)
         (loss, (r, acc, pg, vl, ent, xh)), (grads, dz) = jax.value_and_grad(rollout_loss, (0, 1), has_aux=True)(
-            runner.params, taps)
+            runner.params, taps, bufs0)
         if taps is not None:
             grads = {**grads, "params": hoisted_weight_grads(grads["params"], xh, dz)}
         updates, opt_state = tx.update(grads, runner.opt_state, runner.params)
