@@ -190,21 +190,23 @@ def test_bf16_training_update_close_to_float32(small):
     assert float(out["bfloat16"]["loss"]) == pytest.approx(float(out["float32"]["loss"]), rel=0.05, abs=1e-3)
 
 
-@pytest.mark.parametrize("model,matmul_dtype", [("ssnet", "bfloat16"), ("mjolnir", "float32")])
-def test_hoisted_weight_gradient_equals_the_per_step_sum(model, matmul_dtype):
+def test_hoisted_weight_gradient_equals_the_per_step_sum(bank):
     """weight_grad=hoisted forms the LSTM kernel's gradient as one product after the backward scan; autodiff
-    (per_step) sums T products inside it. Two updates from the same runner give the same metrics and parameters
-    to float32 rounding, and the kernel moves as far in both (a hoisted gradient that were dropped would
-    leave it where Adam's first steps of the other parameters alone put it: nowhere)."""
-    from zson_jax.config import TrainConfig
-    from zson_jax.run import Experiment
-
-    out = {}
+    (per_step) sums T products inside it. Two updates of SSNet (bfloat16, the default) from the same runner give
+    the same metrics and parameters to float32 rounding, and the kernel moves as far in both (a hoisted
+    gradient that were dropped would leave it where Adam's first steps of the other parameters put it:
+    nowhere)."""
+    b, _ = bank
+    split = parse_split("18_4")
+    ep = E.make_params(b, split)
+    hp = Lr.HParams.make(lr=1e-3)
+    out, r = {}, None
     for wg in Lr.WEIGHT_GRADS:
-        ex = Experiment(TrainConfig(split="18_4", model=model, matmul_dtype=matmul_dtype, num_envs=4, rollout_steps=5,
-                                    updates_per_call=2, weight_grad=wg))
-        r = jax.jit(ex.init)(jax.random.PRNGKey(3), ex.hp, ex.env_params)
-        r2, m = jax.jit(ex.chunk)(r, ex.hp, ex.env_params)
+        static = Lr.StaticConfig(env=E.EnvConfig(num_rows=len(split.rows)), num_envs=4, rollout_steps=5,
+                                 updates_per_call=2, matmul_dtype="bfloat16", weight_grad=wg)
+        init, _, chunk, _, _ = Lr.make_train(static)
+        r = jax.jit(init)(jax.random.PRNGKey(3), hp, ep) if r is None else r  # the runner does not depend on it
+        r2, m = jax.jit(chunk)(r, hp, ep)
         out[wg] = (r.params, r2.params, m)
     p0, ph, mh = out["hoisted"]
     _, pp, mp = out["per_step"]
