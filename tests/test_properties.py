@@ -94,7 +94,8 @@ def hidden_view_cs(ref, pose, target, own_row):
 @given(seed=st.integers(0, 2 ** 31 - 1), actions=st.lists(st.integers(0, 5), min_size=1, max_size=70))
 def test_hidden_target_episodes(world, seed, actions):
     """hide_target=1: every episode hides its target's own row: the observation is the plain one with that row
-    zeroed (features and CS), and its own sightings earn no partial reward; success is unchanged."""
+    read as a class out of view, [0, 0, 0, 0, the median of the other rows' CS to the target], and its own
+    sightings earn no partial reward; success is unchanged."""
     b, p, reset, step, observe, ref = world
     p = p.replace(hide_target=jnp.float32(1.0))
     own_rows = np.asarray(p.target_row)
@@ -106,7 +107,7 @@ def test_hidden_target_episodes(world, seed, actions):
         own = own_rows[int(prev.target)]
         assert bool(prev.hidden) and own >= 0  # training targets are seen: their row exists
         plain = np.asarray(observe(p, state.pose, state.target)).copy()
-        plain[own] = 0.0
+        plain[own] = [0.0, 0.0, 0.0, 0.0, np.median(np.delete(ref[1][:, int(prev.target)], own))]
         np.testing.assert_array_equal(np.asarray(obs), plain)
         words = E.random_words(jax.random.fold_in(key, i), (E.RESET_WORDS,))
         state, obs, reward, done, info = step(p, state, jnp.int32(a), words)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from zson_jax.embeddings import class_matrix
-from zson_jax.env import view_cs_max
+from zson_jax.env import hidden_row_cs, view_cs_max
 from zson_jax.errors import UserError, closest
 from zson_jax.evaluation import MAX_STEPS, scene_pool
 from zson_jax.scenes import NUM_HOR, NUM_ROT, UNREACHABLE, SceneGeometry, clean_positions, pose_index, \
@@ -108,7 +108,8 @@ def target_params(ex, name: str, keep_row: bool, raw_scenes: dict, scenes: str =
         cos_hidden[own] = 0.0
     hidden_cs = view_cs_max(np.asarray(p.row_of_vocab)[det_class], cos_hidden[:, None])[:, 0]
     out = out.replace(target_row=np.concatenate([np.asarray(p.target_row), [own]]).astype(np.int32),
-                      cs_max_hidden=np.concatenate([np.asarray(p.cs_max_hidden), hidden_cs[:, None]], 1))
+                      cs_max_hidden=np.concatenate([np.asarray(p.cs_max_hidden), hidden_cs[:, None]], 1),
+                      hidden_cs=np.concatenate([np.asarray(p.hidden_cs), hidden_row_cs(cos[:, None], [own])]))
     out = out.replace(extra=extend_extra(dict(p.extra), vec))
     if c in rows and not keep_row:  # the class is never detected: its row reads [0, 0, 0, 0, CS] everywhere
         r = rows.index(c)

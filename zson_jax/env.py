@@ -66,6 +66,7 @@ class EnvParams:
     cs_max: jax.Array  # (N, 22) largest cosine similarity to each target among the kept rows visible at a pose
     cs_max_hidden: jax.Array  # (N, 22) the same without the target's own row (an episode with its row hidden)
     target_row: jax.Array  # (22,) int32: the input row of each target's own class, -1 where removed (unseen)
+    hidden_cs: jax.Array  # (22,) the CS a hidden target's row shows: the median of the other rows' CS to it
     room_scenes: jax.Array  # (4, 20) training scenes of each room type usable for training, padded
     room_num_scenes: jax.Array  # (4,)
     room_ids: jax.Array  # (4,) the room types with training scenes, padded (an imported scene set may lack some)
@@ -163,12 +164,14 @@ def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, pack
     own = np.flatnonzero(target_row >= 0)
     cos_hidden[target_row[own], own] = 0.0
     cs_max_hidden = view_cs_max(row_of_vocab[det_class], cos_hidden)
+    hidden_cs = hidden_row_cs(cos, target_row)
     dev = lambda x: jnp.asarray(x)  # noqa: E731
     return EnvParams(bank=jax.tree.map(jnp.asarray, bank), cos=dev(cos), cos_t=dev(np.ascontiguousarray(cos.T)),
                      row_of_vocab=dev(row_of_vocab), row_slot=dev(row_slot), slot_feat=dev(slot_feat),
                      det_offset=dev(det_offset), det_row=dev(det_row), det_feat=dev(det_feat),
                      obs_template=dev(obs_template),
                      cs_max=dev(cs_max), cs_max_hidden=dev(cs_max_hidden), target_row=dev(target_row),
+                     hidden_cs=dev(hidden_cs),
                      room_scenes=dev(room_scenes),
                      room_num_scenes=dev(counts), slot_ok=dev(slot_ok),
                      room_ids=dev(np.pad(np.flatnonzero(counts), (0, len(ROOM_TYPES) - int((counts > 0).sum())))
@@ -177,6 +180,15 @@ def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, pack
                      partial_reward_scale=jnp.asarray(1.0, jnp.float32), partial_reward=jnp.asarray(True),
                      hide_target=jnp.asarray(0.0, jnp.float32),
                      extra=jax.tree.map(jnp.asarray, tables(bank, split, glove_path, package)) if tables else {})
+
+
+def hidden_row_cs(cos: np.ndarray, own_rows: np.ndarray) -> np.ndarray:
+    """(T,) the CS each target's hidden row shows: the median of the other rows' CS to that target, so that the
+    row reads as an ordinary class that is not in view."""
+    out = np.zeros(cos.shape[1], np.float32)
+    for t, r in enumerate(own_rows):
+        out[t] = np.median(np.delete(cos[:, t], r) if r >= 0 else cos[:, t])
+    return out
 
 
 def view_cs_max(row_at: np.ndarray, cos: np.ndarray) -> np.ndarray:
@@ -244,14 +256,16 @@ def _observation(cfg: EnvConfig):
 
 
 def observe_state(cfg: EnvConfig, params: EnvParams, state: EnvState):
-    """What the agent sees in `state`: the config's observation; for row observations, the target's own row
-    zeroed (features and CS) in an episode whose target is hidden, as an unseen target's row is absent."""
+    """What the agent sees in `state`: the config's observation; for row observations in an episode whose
+    target is hidden, the target's own row reads as an ordinary class out of view, [0, 0, 0, 0, hidden_cs]: an
+    unseen target's row is absent, and a row of zeros would be a mark that unseen inputs lack."""
     fn = _observation(cfg)
     obs = fn(cfg, params, state.pose, state.target)
     if fn is not rows_observation:
         return obs
     own = (jnp.arange(obs.shape[0]) == params.target_row[state.target]) & state.hidden
-    return jnp.where(own[:, None], 0.0, obs)
+    row = jnp.zeros(obs.shape[1], obs.dtype).at[-1].set(params.hidden_cs[state.target])
+    return jnp.where(own[:, None], row, obs)
 
 
 def target_visible(params: EnvParams, pose, target):
