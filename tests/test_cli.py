@@ -328,3 +328,33 @@ def test_observe_kernel_without_a_compiler_is_one_error_line(tmp_path):
     assert_user_error(run("zson_jax.train", *TINY, "observe=kernel", f"out_dir={tmp_path / 'r'}", env=env),
                       "observe=kernel: the observation kernel is unavailable (no C++ compiler")
     assert not (tmp_path / "r").exists()  # refused before anything was written
+
+
+def test_checkpoint_from_before_an_added_field_restores(tmp_path):
+    """A checkpoint written before the environment state gained `hidden` (run.ADDED_FIELDS) restores, the field
+    from the template (no hidden episode), every other leaf as saved; a checkpoint of another shape is still
+    refused with one error."""
+    from flax import serialization
+
+    from zson_jax.config import parse_overrides, TrainConfig
+    from zson_jax.errors import UserError
+    from zson_jax.run import Checkpoints, Experiment
+
+    ex = Experiment(parse_overrides(TrainConfig, TINY))
+    runner = jax.jit(ex.init)(jax.random.PRNGKey(1), ex.hp, ex.env_params)
+    old = serialization.to_state_dict(runner)
+    del old["env_state"]["hidden"]
+    ck = Checkpoints(tmp_path / "checkpoints")
+    host = {"updates": np.asarray(3), "episodes": np.asarray(7), "env_steps": np.asarray(60)}
+    ck.mngr.save(3, args=ck.ocp.args.StandardSave({"runner": old, "host": host}))
+    ck.mngr.wait_until_finished()
+    template = jax.jit(ex.init)(jax.random.PRNGKey(2), ex.hp, ex.env_params)  # other values, same shapes
+    step, state, h = ck.restore(template, {"updates": 0, "episodes": 0, "env_steps": 0})
+    assert step == 3 and h == {"updates": 3, "episodes": 7, "env_steps": 60}
+    assert not np.asarray(state.env_state.hidden).any()
+    for a, b in zip(jax.tree.leaves(jax.device_get(state)), jax.tree.leaves(jax.device_get(runner))):
+        np.testing.assert_array_equal(a, b)
+    other = jax.jit(Experiment(parse_overrides(TrainConfig, [*TINY, "num_envs=2"])).init)(
+        jax.random.PRNGKey(2), ex.hp, ex.env_params)
+    with pytest.raises(UserError, match="cannot be restored into this config"):
+        ck.restore(other, {"updates": 0, "episodes": 0, "env_steps": 0})
