@@ -69,6 +69,9 @@ def assert_user_error(r, msg):
     (["model=mjolnir", "self_attention=false"], "self_attention=false is SSNet's ablation"),
     (["matmul_dtype=float16"], "matmul_dtype='float16': must be one of float32, bfloat16"),
     (["observe=fast"], "observe='fast': must be one of auto, kernel, xla"),
+    (["weight_grad=once"], "weight_grad='once': must be one of hoisted, per_step"),
+    (["hide_target=1.5"], "hide_target=1.5: a share of the training episodes, from 0 to 1"),
+    (["hide_target=0.5", "model=mjolnir"], "hide_target is SSNet's (its rows input and partial reward); model=mjolnir"),
     (["rollout_steps=31"], "rollout_steps=31: must not exceed the training episode limit of 30 steps"),
     (["out_dir=/proc/zson"], "is not writable"),
 ])
