@@ -359,5 +359,5 @@ def test_checkpoint_from_before_an_added_field_restores(tmp_path):
         np.testing.assert_array_equal(a, b)
     other = jax.jit(Experiment(parse_overrides(TrainConfig, [*TINY, "num_envs=2"])).init)(
         jax.random.PRNGKey(2), ex.hp, ex.env_params)
-    with pytest.raises(UserError, match="cannot be restored into this config"):
+    with pytest.raises(UserError, match="cannot be restored into this config .ValueError: Requested shape"):
         ck.restore(other, {"updates": 0, "episodes": 0, "env_steps": 0})

@@ -160,7 +160,8 @@ class Checkpoints:
                 older = _without(target, ADDED_FIELDS)
                 tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(jax.tree.map(spec, older)))
                 tree = _with(tree, target, ADDED_FIELDS)
-            except Exception:
+            except Exception as e2:  # of the two, the one that names arrays (the other a tree-structure mismatch)
+                e = e2 if "tree structures do not match" in str(e) else e
                 raise UserError(f"checkpoint {step} cannot be restored into this config ({type(e).__name__}: "
                                 f"{str(e).splitlines()[0][:160]})") from None
         runner = serialization.from_state_dict(template_runner, tree["runner"])
