@@ -147,20 +147,18 @@ def make_train(static: StaticConfig):
     if T > ecfg.max_steps:  # the truncation buffer of the rollout holds one episode end per environment
         raise ValueError(f"rollout_steps={T} exceeds the episode limit max_steps={ecfg.max_steps}")
 
-    def policy(params, carry, obs, first, prev_probs, ctx, prepared, dropout_key=None):
+    def policy(params, carry, obs, first, prev_probs, ctx, prepared, dropout_key=None, tap=None):
+        """One step of the model after the episode-start reset. `tap`: the LSTM taps of hoisted_weight_grads;
+        with them it also returns each LSTMCell's product input (else None)."""
         carry, prev_probs = reset_where(first, (carry, prev_probs))
         train = dropout_key is not None
-        carry, logits, value = model.apply(params, carry, obs, prev_probs, ctx, prepared, train,
-                                           rngs={"dropout": dropout_key} if train else None)
-        return carry, logits, value, prev_probs
-
-    def tapped_policy(params, carry, obs, first, prev_probs, ctx, prepared, dropout_key, tap):
-        """`policy` with the LSTM taps of hoisted_weight_grads: also returns each LSTMCell's product input."""
-        carry, prev_probs = reset_where(first, (carry, prev_probs))
-        train = dropout_key is not None
-        (carry, logits, value), st = model.apply(
-            {"params": params["params"], "perturbations": tap}, carry, obs, prev_probs, ctx, prepared, train,
-            rngs={"dropout": dropout_key} if train else None, mutable=["intermediates"])
+        rngs = {"dropout": dropout_key} if train else None
+        if tap is None:
+            carry, logits, value = model.apply(params, carry, obs, prev_probs, ctx, prepared, train, rngs=rngs)
+            return carry, logits, value, prev_probs, None
+        (carry, logits, value), st = model.apply({"params": params["params"], "perturbations": tap}, carry, obs,
+                                                 prev_probs, ctx, prepared, train, rngs=rngs,
+                                                 mutable=["intermediates"])
         return carry, logits, value, prev_probs, st["intermediates"]
 
     def zero_taps(params, r: Runner, ctx):
@@ -206,12 +204,8 @@ def make_train(static: StaticConfig):
                 tap, t = xs if xs is not None else (None, None)
                 key, k_act, k_env = jax.random.split(r.key, 3)
                 k_drop = jax.random.fold_in(k_act, 1) if spec.dropout else None
-                if tap is None:
-                    carry, logits, value, pp = policy(params, r.carry, r.obs, r.first, r.prev_probs, ctx, prepared,
-                                                      k_drop)
-                else:
-                    carry, logits, value, pp, xh = tapped_policy(params, r.carry, r.obs, r.first, r.prev_probs, ctx,
-                                                                 prepared, k_drop, tap)
+                carry, logits, value, pp, xh = policy(params, r.carry, r.obs, r.first, r.prev_probs, ctx, prepared,
+                                                      k_drop, tap)
                 action = jax.random.categorical(k_act, sg(logits))
                 probs = jax.nn.softmax(sg(logits))
                 env_state, obs, reward, done, info = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0, None))(
@@ -238,7 +232,7 @@ def make_train(static: StaticConfig):
             xs = None if taps is None else (taps, jnp.arange(T))
             (r, acc, tb, bufs), tr = jax.lax.scan(env_step, (runner, acc0, tb0, bufs0), xs, length=T)
             r = r.replace(carry=sg(r.carry))
-            _, _, last_value, _ = policy(sg(params), r.carry, r.obs, r.first, r.prev_probs, ctx, sg(prepared))
+            _, _, last_value, _, _ = policy(sg(params), r.carry, r.obs, r.first, r.prev_probs, ctx, sg(prepared))
             # One truncation per environment at most: T <= max_steps (checked in make_train).
             _, _, v_term = model.apply(sg(params), *tb, ctx, sg(prepared))
             values = tr["value"]

@@ -157,9 +157,9 @@ class Checkpoints:
             tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(jax.tree.map(spec, target)))
         except Exception as e:  # orbax raises several types for mismatched or damaged trees
             try:  # a checkpoint from before a field was added: the field takes the template's value
-                older = _without(target, ADDED_FIELDS)
+                older = _fields(target, ADDED_FIELDS)
                 tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(jax.tree.map(spec, older)))
-                tree = _with(tree, target, ADDED_FIELDS)
+                tree = _fields(tree, ADDED_FIELDS, template=target)
             except Exception as e2:  # of the two, the one that names arrays (the other a tree-structure mismatch)
                 e = e2 if "tree structures do not match" in str(e) else e
                 raise UserError(f"checkpoint {step} cannot be restored into this config ({type(e).__name__}: "
@@ -173,25 +173,18 @@ class Checkpoints:
 ADDED_FIELDS = (("runner", "env_state", "hidden"),)
 
 
-def _without(tree: dict, paths) -> dict:
-    out = dict(tree)
-    for path in paths:
-        node = out
-        for k in path[:-1]:
-            node[k] = dict(node[k])
-            node = node[k]
-        node.pop(path[-1], None)
-    return out
-
-
-def _with(tree: dict, template: dict, paths) -> dict:
+def _fields(tree: dict, paths, template: dict | None = None) -> dict:
+    """`tree` (nested dicts, copied along the paths) without the leaves at `paths`, or with the template's there."""
     out = dict(tree)
     for path in paths:
         node, src = out, template
         for k in path[:-1]:
             node[k] = dict(node[k])
-            node, src = node[k], src[k]
-        node[path[-1]] = src[path[-1]]
+            node, src = node[k], None if src is None else src[k]
+        if src is None:
+            node.pop(path[-1], None)
+        else:
+            node[path[-1]] = src[path[-1]]
     return out
 
 
