@@ -359,5 +359,14 @@ def test_checkpoint_from_before_an_added_field_restores(tmp_path):
         np.testing.assert_array_equal(a, b)
     other = jax.jit(Experiment(parse_overrides(TrainConfig, [*TINY, "num_envs=2"])).init)(
         jax.random.PRNGKey(2), ex.hp, ex.env_params)
-    with pytest.raises(UserError, match="cannot be restored into this config .ValueError: Requested shape"):
+    with pytest.raises(UserError, match=r"cannot be restored into this config \(runner/.*: saved float32\[4, .*, "
+                                        r"this config float32\[2, "):
         ck.restore(other, {"updates": 0, "episodes": 0, "env_steps": 0})
+    # the same through the command: one line, none of the asyncio tracebacks of orbax's reads left in flight
+    import dataclasses
+    (tmp_path / "config.json").write_text(json.dumps(dataclasses.asdict(
+        parse_overrides(TrainConfig, [*TINY, "num_envs=2"]))))
+    assert_user_error(run("zson_jax.evaluate", f"run_dir={tmp_path}"), "saved float32[4, ")
+    (tmp_path / "checkpoints" / "3" / "default" / "_METADATA").write_text("damaged")
+    with pytest.raises(UserError, match="checkpoint 3 cannot be restored into this config .its metadata is unre"):
+        ck.restore(template, {"updates": 0, "episodes": 0, "env_steps": 0})

@@ -130,7 +130,8 @@ class Checkpoints:
 
         self.ocp = ocp
         self.mngr = ocp.CheckpointManager(directory.resolve(), options=ocp.CheckpointManagerOptions(
-            max_to_keep=2, create=True, enable_async_checkpointing=False))
+            max_to_keep=2, create=True, enable_async_checkpointing=False),
+            item_handlers=ocp.StandardCheckpointHandler())  # so that item_metadata can read the saved shapes
 
     def latest(self):
         return self.mngr.latest_step()
@@ -153,17 +154,24 @@ class Checkpoints:
                 return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
             return jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype)
 
+        # Checked against the saved shapes before reading: a refused restore leaves orbax's reads in flight, whose
+        # callbacks then print hundreds of lines of asyncio tracebacks into the user's terminal.
+        refuse = lambda why: UserError(f"checkpoint {step} cannot be restored into this config ({why})")  # noqa: E731
         try:
-            tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(jax.tree.map(spec, target)))
-        except Exception as e:  # orbax raises several types for mismatched or damaged trees
-            try:  # a checkpoint from before a field was added: the field takes the template's value
-                older = _fields(target, ADDED_FIELDS)
-                tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(jax.tree.map(spec, older)))
-                tree = _fields(tree, ADDED_FIELDS, template=target)
-            except Exception as e2:  # of the two, the one that names arrays (the other a tree-structure mismatch)
-                e = e2 if "tree structures do not match" in str(e) else e
-                raise UserError(f"checkpoint {step} cannot be restored into this config ({type(e).__name__}: "
-                                f"{str(e).splitlines()[0][:160]})") from None
+            saved = _shapes(self.mngr.item_metadata(step))
+        except Exception as e:  # orbax raises several types for a damaged or foreign directory
+            raise refuse(f"its metadata is unreadable: {type(e).__name__}: {str(e).splitlines()[0][:120]}") from None
+        want = _shapes(target)
+        added = {p for p in want.keys() - saved.keys() if p in ADDED_FIELDS}
+        older = _fields(target, added) if added else target
+        diff = _first_difference(saved, _shapes(older))
+        if diff:
+            raise refuse(diff)
+        try:
+            tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(jax.tree.map(spec, older)))
+        except Exception as e:  # damaged array files
+            raise refuse(f"its arrays are unreadable: {type(e).__name__}: {str(e).splitlines()[0][:160]}") from None
+        tree = _fields(tree, added, template=target) if added else tree
         runner = serialization.from_state_dict(template_runner, tree["runner"])
         return step, runner, {k: v.item() for k, v in tree["host"].items()}
 
@@ -171,6 +179,28 @@ class Checkpoints:
 # Fields added to the checkpointed state since runs were recorded (paths in its state dict), each restored from
 # the template where a checkpoint lacks it: env_state.hidden (hide_target), False in every run before it.
 ADDED_FIELDS = (("runner", "env_state", "hidden"),)
+
+
+def _shapes(tree) -> dict:
+    """Nested dicts of arrays (or orbax's array metadata) -> {path of keys: (shape, dtype)}."""
+    out = {}
+    for path, x in jax.tree_util.tree_leaves_with_path(tree):
+        out[tuple(str(getattr(k, "key", k)) for k in path)] = (tuple(x.shape), np.dtype(x.dtype))
+    return out
+
+
+def _first_difference(saved: dict, want: dict) -> str | None:
+    """What first tells the saved arrays from the wanted ones, in words; None where they agree."""
+    name = "/".join
+    for p in sorted(want.keys() - saved.keys()):
+        return f"it lacks {name(p)}"
+    for p in sorted(saved.keys() - want.keys()):
+        return f"it holds {name(p)}, which this config has not"
+    for p in sorted(want):
+        if saved[p] != want[p]:
+            (s, sd), (w, wd) = saved[p], want[p]
+            return f"{name(p)}: saved {sd}{list(s)}, this config {wd}{list(w)}"
+    return None
 
 
 def _fields(tree: dict, paths, template: dict | None = None) -> dict:
