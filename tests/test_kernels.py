@@ -193,8 +193,10 @@ def test_attention_kernel_matches_xla_forward_and_backward(params, bank):
 
     assert kernels.attend_unavailable_reason() is None
     for q, k, v, g in (_attention_inputs(params, bank[0].next_pose.shape[0]),
-                       tuple(jnp.asarray(np.random.default_rng(1).normal(size=(32, 93, 5)).astype(np.float32) * s)
-                             for s in (2.0, 2.0, 1.0, 1.0))):
+                       *(tuple(jnp.asarray(np.random.default_rng(1).normal(size=shape).astype(np.float32) * s)
+                               for s in (2.0, 2.0, 1.0, 1.0))
+                         # SSNet's size, then a last block of 4 rows with d = 3, and fewer rows than one block
+                         for shape in ((32, 93, 5), (4, 20, 3), (2, 7, 8)))):
         outs = []
         for f in (attend, attend_kernel):
             y, vjp = jax.vjp(jax.jit(f), q, k, v)

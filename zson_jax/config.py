@@ -17,7 +17,8 @@ class TrainConfig:
     self_attention: bool = True
     matmul_dtype: str = "bfloat16"  # of the LSTM's product (95% of the FLOPs): bfloat16 with float32 sums, or float32
     observe: str = "auto"  # how observations are built, same bits: kernel (CPU), xla, auto (kernel on 1 CPU device)
-    attention: str = "auto"  # SSNet's self-attention: kernel (CPU), xla, auto (kernel on 1 CPU device from 64 envs); float32 rounding apart
+    attention: str = "auto"  # SSNet's self-attention: kernel (CPU), xla, auto (kernel on 1 CPU device); float32 rounding apart
+    attention_kernel_from: int = 16  # environments from which attention=auto takes the kernel (runs before it: 64)
     weight_grad: str = "hoisted"  # the LSTM kernel's gradient: one product per update, or per_step (runs before it); float32 rounding apart
     partial_reward: bool = True
     partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
@@ -62,7 +63,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 # Keys added after runs were recorded, with the value those runs used (their config.json lacks the key).
 LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "", "num_processes": 1,
-                   "attention": "xla", "weight_grad": "per_step"}
+                   "attention": "xla", "weight_grad": "per_step", "attention_kernel_from": 64}
 
 
 def from_saved(saved: dict) -> dict:
@@ -118,7 +119,7 @@ def parse_overrides(cls, argv: list[str]):
 
 def validate(cfg):
     positive_int = ("num_envs", "rollout_steps", "total_episodes", "updates_per_call", "checkpoint_every",
-                    "eval_episodes_per_room")
+                    "eval_episodes_per_room", "attention_kernel_from")
     for k in positive_int:
         if hasattr(cfg, k) and getattr(cfg, k) <= 0:
             raise UserError(f"{k}={getattr(cfg, k)}: must be positive")

@@ -124,15 +124,17 @@ def _ready(reason_of, what: str) -> None:
 
 
 def attend_forward(q, k, v):
-    """softmax(q k^T) v over (..., n, d) float32 arrays (every leading axis a batch of independent rows)."""
+    """softmax(q k^T) v over (..., n, d) float32 arrays (every leading axis a batch of independent rows), and
+    each row's log-sum-exp of its scores, (..., n), from which attend_backward recomputes the weights."""
     _ready(attend_unavailable_reason, "attention kernel")
-    call = jax.ffi.ffi_call(ATTEND_FORWARD, jax.ShapeDtypeStruct(q.shape, jnp.float32), vmap_method="broadcast_all")
+    out = (jax.ShapeDtypeStruct(q.shape, jnp.float32), jax.ShapeDtypeStruct(q.shape[:-1], jnp.float32))
+    call = jax.ffi.ffi_call(ATTEND_FORWARD, out, vmap_method="broadcast_all")
     return call(q, k, v)
 
 
-def attend_backward(q, k, v, y, dy):
-    """(dq, dk, dv) of attend_forward at (q, k, v), whose output was y, for the output cotangent dy."""
+def attend_backward(q, k, v, y, lse, dy):
+    """(dq, dk, dv) of attend_forward at (q, k, v), whose outputs were (y, lse), for the output cotangent dy."""
     _ready(attend_unavailable_reason, "attention kernel")
     out = jax.ShapeDtypeStruct(q.shape, jnp.float32)
     call = jax.ffi.ffi_call(ATTEND_BACKWARD, (out, out, out), vmap_method="broadcast_all")
-    return call(q, k, v, y, dy)
+    return call(q, k, v, y, lse, dy)

@@ -31,13 +31,10 @@ def static_config(cfg: TrainConfig, env_cfg: E.EnvConfig) -> Lr.StaticConfig:
                            attention=attention_impl(cfg), weight_grad=cfg.weight_grad)
 
 
-AUTO_ATTENTION_KERNEL_FROM = 64  # environments: train_sps 0.8x of XLA's at 16, 1.3x at 64 (docs/performance.md)
-
-
 def attention_impl(cfg: TrainConfig) -> str:
-    """The self-attention's path. auto: the kernel for SSNet's self-attention on one CPU device from 64
-    environments on (at 16 XLA's is faster, docs/performance.md) where it builds, else XLA (GPUs; sharded runs,
-    where GSPMD cannot split a custom call's batch)."""
+    """The self-attention's path. auto: the kernel for SSNet's self-attention on one CPU device from
+    cfg.attention_kernel_from environments on (below 16 not measured: kept on XLA) where it builds, else XLA
+    (GPUs; sharded runs, where GSPMD cannot split a custom call's batch)."""
     import jax
 
     if cfg.attention == "kernel":
@@ -48,7 +45,7 @@ def attention_impl(cfg: TrainConfig) -> str:
     if cfg.attention != "auto":
         return cfg.attention
     if cfg.model != "ssnet" or not cfg.self_attention or sharded(cfg) or jax.default_backend() != "cpu" or \
-            cfg.num_envs < AUTO_ATTENTION_KERNEL_FROM:
+            cfg.num_envs < cfg.attention_kernel_from:
         return "xla"
     from zson_jax import kernels
 

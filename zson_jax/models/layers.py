@@ -138,15 +138,17 @@ ATTENTION_IMPLS = ("xla", "kernel")  # the formulation above, or the CPU kernel 
 @jax.custom_vjp
 def attend_kernel(q, k, v):
     """`attend` through the CPU kernel: each environment's weights computed and used in L1, never stored;
-    the backward recomputes them. Equal to `attend` to float32 rounding (another order of the sums)."""
+    the backward recomputes them from each row's log-sum-exp. Equal to `attend` to float32 rounding (another order of the sums)."""
     from zson_jax import kernels
 
-    return kernels.attend_forward(q, k, v)
+    return kernels.attend_forward(q, k, v)[0]
 
 
 def _attend_kernel_fwd(q, k, v):
-    y = attend_kernel(q, k, v)
-    return y, (q, k, v, y)
+    from zson_jax import kernels
+
+    y, lse = kernels.attend_forward(q, k, v)
+    return y, (q, k, v, y, lse)
 
 
 def _attend_kernel_bwd(res, dy):
