@@ -64,6 +64,7 @@ def assert_user_error(r, msg):
     (["lr=0"], "lr=0.0: must be positive"),
     (["model=ssnt"], "unknown model 'ssnt': models are ssnet, zs_baseline, mjolnir, random"),
     (["attention=kernl"], "attention='kernl': must be one of auto, kernel, xla (did you mean: kernel"),
+    (["attention_kernel_from=0"], "attention_kernel_from=0: must be positive"),
     (["attention=kernel", "model=mjolnir"], "attention=kernel is SSNet's self-attention; model=mjolnir"),
     (["model=random"], "model=random has no parameters to train; evaluate it with"),
     (["model=mjolnir", "self_attention=false"], "self_attention=false is SSNet's ablation"),

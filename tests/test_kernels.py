@@ -234,3 +234,21 @@ def test_training_with_the_attention_kernel_follows_xla(params):
     # three updates later the parameters differ from the XLA path's by float32 rounding only
     chex.assert_trees_all_close(out[1][0], out[0][0], rtol=1e-4, atol=1e-6)
     chex.assert_trees_all_close(out[1][1], out[0][1], rtol=1e-4)
+
+
+def test_attention_auto_takes_the_kernel_from_attention_kernel_from():
+    """auto: the kernel from attention_kernel_from environments (16), XLA below and for other models; a run
+    recorded before the key (config.json without it) keeps its threshold of 64, so its 16 environments stay on
+    XLA and its numbers reproduce."""
+    import dataclasses
+
+    from zson_jax.config import TrainConfig, from_saved
+    from zson_jax.run import attention_impl
+
+    assert attention_impl(TrainConfig(num_envs=16)) == "kernel"
+    assert attention_impl(TrainConfig(num_envs=8)) == "xla"
+    assert attention_impl(TrainConfig(num_envs=16, model="mjolnir")) == "xla"
+    assert attention_impl(TrainConfig(num_envs=16, attention_kernel_from=32)) == "xla"
+    saved = {k: v for k, v in dataclasses.asdict(TrainConfig(num_envs=16)).items() if k != "attention_kernel_from"}
+    assert attention_impl(TrainConfig(**from_saved(saved))) == "xla"
+    assert attention_impl(TrainConfig(**from_saved({**saved, "num_envs": 64}))) == "kernel"
