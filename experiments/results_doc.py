@@ -14,7 +14,7 @@ from pathlib import Path
 
 from zson_jax import models
 from zson_jax.config import RUN_INDEPENDENT, TrainConfig, from_saved
-from zson_jax.evaluation import table
+from zson_jax.evaluation import PAPER, table
 
 ROOT = Path(__file__).resolve().parent.parent
 KEEP = ("config.json", "versions.json", "eval.json", "eval_random.json", "metrics.jsonl", "timing.jsonl",
@@ -139,6 +139,70 @@ def sweep_tables(res: Path) -> list[str]:
     return lines
 
 
+def update_minutes(timing: Path) -> tuple[float, float, int]:
+    """(minutes of update time, the same without the chunks stopped for a benchmark, how many those were): a
+    chunk over 5x the median is one a `kill -STOP` of the campaign fell into (its time was the pause)."""
+    secs = [json.loads(ln)["seconds"] for ln in timing.read_text().splitlines()]
+    med = statistics.median(secs)
+    stopped = [x for x in secs if x > 5 * med]
+    return sum(secs) / 60, (sum(secs) - sum(stopped) + med * len(stopped)) / 60, len(stopped)
+
+
+def curve_tables(res: Path) -> list[str]:
+    """Per recorded sweep whose members evaluated on the test scenes during training (eval_every): each seed's
+    SR at every evaluation and at the end, its best, the end as a share of the best, against the paper's SSNet
+    (issue 12's acceptance: each seed at least the paper's SR at the end, and at least 90% of its best); with the
+    learning curves (docs/img/<sweep>.png, one line per seed)."""
+    lines = []
+    for d in sorted(p for p in res.iterdir() if (p / "sweep.json").exists()):
+        listing = json.loads((d / "sweep.json").read_text())
+        members = []
+        for m in listing["members"]:
+            f, final = d / m["dir"] / "metrics.jsonl", d / m["dir"] / "eval.json"
+            if not (f.exists() and final.exists()):
+                continue
+            evals = [(r["episodes"], r["eval"]) for r in map(json.loads, f.read_text().splitlines()) if "eval" in r]
+            if evals:
+                members.append((m, evals, json.loads(final.read_text())))
+        if not members:
+            continue
+        cfg = from_saved(json.loads((d / members[0][0]["dir"] / "config.json").read_text()))
+        paper = PAPER.get(cfg["split"], {}).get(models.get(cfg["model"]).label)
+        img = ROOT / "docs" / "img" / f"{d.name}.png"
+        from zson_jax.plot import main as plot
+
+        plot([f"run_dir={d}", f"out={img}", "seeds=lines"])
+        firsts = {prog["members"][0] for prog in listing["programs"]}
+        times = [update_minutes(d / m["dir"] / "timing.jsonl") for m, _, _ in members if m["name"] in firsts]
+        total, alone, stopped = (sum(t[i] for t in times) for i in range(3))
+        lines += [f"## Evaluations during training: sweep {d.name} (test scenes)", "",
+                  f"`{listing['command']}`", "",
+                  f"The first member with today's keys: `{command_keys(cfg)}`.", "",
+                  f"Split {cfg['split']}, {cfg['total_episodes']:,} episodes per member, an evaluation every "
+                  f"{cfg['eval_every']:,} episodes on the 40 test scenes ({cfg['eval_episodes_per_room']} episodes "
+                  f"per room type and group), the end's from eval.json. {total:.0f} min of update time for the "
+                  f"program{'s' if len(times) > 1 else ''} (its members vmapped), {alone:.0f} min without the "
+                  f"{stopped} calls that a stop of the run for a benchmark fell into. L>=1 SR in percent.", "",
+                  f"![{d.name}](img/{d.name}.png)", ""]
+        for g, col in (("unseen", 0), ("seen", 4)):
+            at = [ep for ep, _ in members[0][1]]
+            ref = f"; the paper's SSNet: {paper[col]}" if paper else ""
+            lines += [f"{g.capitalize()} classes (episodes of seed {members[0][0]['settings'].get('seed')}; the "
+                      f"others within a few hundred{ref}):", "",
+                      "| seed | " + " | ".join(f"{ep:,}" for ep in at) + " | end | best | end / best |",
+                      "|---|" + "---|" * (len(at) + 3)]
+            for m, evals, final in members:
+                srs = [v[g]["SR"] for _, v in evals] + [final[g]["L>=1"]["SR"]]
+                best = max(srs)
+                lines.append(f"| {m['settings'].get('seed')} | " + " | ".join(f"{x:.1f}" for x in srs)
+                             + f" | {best:.1f} | {srs[-1] / best:.2f} |")
+            lines.append("")
+        notes = d / "NOTES.md"
+        if notes.exists():
+            lines += [notes.read_text().strip(), ""]
+    return lines
+
+
 def recipe_tables(res: Path) -> list[str]:
     """Per recorded sweep whose members evaluated on the validation scenes (eval_scenes=val): per setting, the
     fraction of seeds that take off, the final and best validation SR during training (mean over seeds, and
@@ -223,6 +287,7 @@ def main(argv):
     summary = res / "RECIPE_SUMMARY.md"  # the recipe study's conclusions so far, written by its author
     if summary.exists():
         lines += [summary.read_text().strip(), ""]
+    lines += curve_tables(res)
     lines += recipe_tables(res)
     lines += sweep_tables(res)
     lines += seed_tables(runs)
