@@ -100,6 +100,20 @@ def test_missing_word_vectors_and_scene_file(tmp_path, monkeypatch):
     assert not any((tmp_path / x).exists() for x in "abcd")
 
 
+def test_every_key_value_command_lists_its_keys_on_help():
+    for module, key in (("zson_jax.train", "num_envs=16"), ("zson_jax.sweep", "num_envs=16"),
+                        ("zson_jax.evaluate", "scenes=test"), ("zson_jax.bench", "num_envs=256"),
+                        ("zson_jax.visualize", "episode=best"), ("zson_jax.plot", "seeds=band")):
+        for flag in ("--help", "-h", "help"):
+            r = call(module, "seed=1", flag)
+            assert r.returncode == 0 and not r.stderr, (module, r.stderr)
+            assert r.stdout.startswith(f"`python -m {module}"), r.stdout[:300]
+            assert re.search(rf"\n  {re.escape(key)}( |\n)", r.stdout), r.stdout[:300]
+    r = call("zson_jax.train", "--help")
+    assert "preset=" in r.stdout and "  quick: num_envs=16 rollout_steps=5" in r.stdout
+    assert "  lr=0.001" in r.stdout and "Adam (amsgrad) learning rate" in r.stdout
+
+
 def test_evaluate_bad_input(tmp_path):
     assert_user_error(call("zson_jax.evaluate"), "pass run_dir=DIR (a training run), or model=random split=SPLIT")
     assert_user_error(call("zson_jax.evaluate", "model=ssnet"), "model=ssnet is trained: pass run_dir=DIR")

@@ -37,16 +37,17 @@ from zson_jax.timing import best_time, matmul_gflops, timed
 @dataclasses.dataclass
 class BenchConfig:
     split: str = "14_8"
-    model: str = "ssnet"
+    model: str = "ssnet"  # the model whose training step is timed
     num_envs: int = 256
     rollout_steps: int = 20
-    updates_per_call: int = 10
-    env_steps_per_call: int = 200
-    repeats: int = 3
-    matmul_size: int = 2048
+    updates_per_call: int = 10  # updates per timed call
+    env_steps_per_call: int = 200  # environment steps per timed call of env_sps
+    repeats: int = 3  # timed calls after the warm-up; the fastest counts
+    matmul_size: int = 2048  # of the square products that give the machine's GFLOP/s (mfu's denominator)
     matmul_dtype: str = TrainConfig.matmul_dtype  # as training uses by default
     observe: str = TrainConfig.observe
     attention: str = TrainConfig.attention
+    attention_kernel_from: int = TrainConfig.attention_kernel_from
     weight_grad: str = TrainConfig.weight_grad
     eval_episodes_per_room: int = 250  # the test list whose evaluation is timed (2,000 episodes for 14_8)
 
@@ -82,7 +83,8 @@ def main(argv) -> int:
     cfg = parse_overrides(BenchConfig, argv)
     tc = TrainConfig(split=cfg.split, model=cfg.model, num_envs=cfg.num_envs, rollout_steps=cfg.rollout_steps,
                      updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype, observe=cfg.observe,
-                     attention=cfg.attention, weight_grad=cfg.weight_grad)
+                     attention=cfg.attention, attention_kernel_from=cfg.attention_kernel_from,
+                     weight_grad=cfg.weight_grad)
     if not models.get(tc.model).trainable:
         raise UserError(f"model={cfg.model} has no training step to measure")
     ex = Experiment(tc)

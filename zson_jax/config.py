@@ -8,37 +8,37 @@ from typing import Any
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from zson_jax.errors import UserError, closest
+from zson_jax.errors import HELP_FLAGS, HelpRequested, UserError, closest
 
 @dataclasses.dataclass
 class TrainConfig:
     split: str = "14_8"  # 18_4, 14_8, normal, or a comma list of unseen target classes
     model: str = "ssnet"  # ssnet, zs_baseline, mjolnir (random: evaluate only); see zson_jax/models/
-    self_attention: bool = True
+    self_attention: bool = True  # SSNet's self-attention over the detection rows (false: the paper's ablation)
     matmul_dtype: str = "bfloat16"  # of the LSTM's product (95% of the FLOPs): bfloat16 with float32 sums, or float32
     observe: str = "auto"  # how observations are built, same bits: kernel (CPU), xla, auto (kernel on 1 CPU device)
     attention: str = "auto"  # SSNet's self-attention: kernel (CPU), xla, auto (kernel on 1 CPU device); float32 rounding apart
     attention_kernel_from: int = 16  # environments from which attention=auto takes the kernel (runs before it: 64)
     weight_grad: str = "hoisted"  # the LSTM kernel's gradient: one product per update, or per_step (runs before it); float32 rounding apart
-    partial_reward: bool = True
+    partial_reward: bool = True  # the semantic reward for seeing objects similar to the target (false: ablation)
     partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
     hide_target: float = 0.0  # share of training episodes whose target's own row is hidden (SSNet; beyond the paper)
-    seed: int = 0
+    seed: int = 0  # fixes parameters, episodes and sampled actions
     # the recipe (docs/training.md, "Choosing the recipe"): 16 environments x 5 steps at lr 1e-3
-    num_envs: int = 16
-    rollout_steps: int = 5
+    num_envs: int = 16  # environments stepped together (one synchronous A2C batch)
+    rollout_steps: int = 5  # steps per environment between updates
     total_episodes: int = 900_000  # the paper's budget
-    lr: float = 1e-3
-    gamma: float = 0.99
-    gae_tau: float = 1.0
-    entropy_coef: float = 0.01
-    value_coef: float = 0.5
-    max_grad_norm: float = 100.0
+    lr: float = 1e-3  # Adam (amsgrad) learning rate
+    gamma: float = 0.99  # discount
+    gae_tau: float = 1.0  # GAE lambda (1.0: the released code's n-step returns)
+    entropy_coef: float = 0.01  # weight of the policy's entropy bonus
+    value_coef: float = 0.5  # weight of the value loss
+    max_grad_norm: float = 100.0  # global gradient-norm clip
     updates_per_call: int = 20  # updates per compiled call (one progress-bar tick)
     checkpoint_every: int = 200  # updates between checkpoints
     eval_every: int = 0  # training episodes between evaluations; 0: only at the end
     eval_scenes: str = "test"  # where a run evaluates: test (the 40 test scenes) or val (to choose hyperparameters)
-    eval_episodes_per_room: int = 250
+    eval_episodes_per_room: int = 250  # evaluation episodes per room type and class group (250: the 2,000 of the paper)
     eval_seed: int = 0  # fixes the evaluation episode list
     devices: int = 1  # data parallelism: shard the environments over this many devices of each process (0: all)
     coordinator: str = ""  # HOST:PORT of process 0, for a run over several processes (zson_jax/distributed.py)
@@ -47,8 +47,8 @@ class TrainConfig:
     peer_timeout: int = 600  # seconds without progress after which a process of a group stops with an error
     glove: str = ""  # a GloVe text file; empty: the packaged 106 vectors
     bank: str = ""  # a scene file of `python -m zson_jax.scenes import`; empty: the packaged 120 iTHOR scenes
-    out_dir: str = "runs/default"
-    resume: bool = False
+    out_dir: str = "runs/default"  # the run directory (config, metrics, checkpoints, evaluations)
+    resume: bool = False  # continue the run in out_dir from its latest checkpoint
     preset: str = ""  # "quick": the README's short run; "paper": the paper's 900,000 episodes
 
 
@@ -78,8 +78,32 @@ RUN_INDEPENDENT = {"out_dir", "resume", "eval_every", "eval_scenes", "checkpoint
                    "coordinator", "process_id", "peer_timeout"}
 
 
+def help_text(cls) -> str:
+    """The keys of the dataclass `cls` with their defaults and the comments beside them in its source, and the
+    presets where the keys are train's: what `--help` prints after the command's own description."""
+    import inspect
+    import re
+
+    notes = {}
+    for line in inspect.getsource(cls).splitlines():
+        m = re.match(r"\s+(\w+)\s*:[^#]*#\s*(.*)$", line)
+        if m:
+            notes[m.group(1)] = m.group(2)
+    show = lambda v: str(v).lower() if isinstance(v, bool) else str(v)  # noqa: E731  (as typed: true, not True)
+    rows = [(f"{f.name}={show(f.default)}", notes.get(f.name, "")) for f in dataclasses.fields(cls)]
+    width = max(len(r[0]) for r in rows) + 2
+    out = ["keys (key=value, shown with its default):"] + [f"  {k:<{width}}{note}".rstrip() for k, note in rows]
+    if cls is TrainConfig:
+        out += ["", "presets (preset=NAME sets these; keys given beside it win):"]
+        out += [f"  {name}: " + " ".join(f"{k}={show(v)}" for k, v in values.items()) for name, values in PRESETS.items()]
+    return "\n".join(out)
+
+
 def key_values(cls, argv: list[str]) -> list[tuple[str, str]]:
-    """`key=value` strings -> (key, value) pairs, every key a field of the dataclass `cls` (UserError if not)."""
+    """`key=value` strings -> (key, value) pairs, every key a field of the dataclass `cls` (UserError if not);
+    HelpRequested where an argument asks for help."""
+    if any(a in HELP_FLAGS for a in argv):
+        raise HelpRequested(help_text(cls))
     fields = {f.name for f in dataclasses.fields(cls)}
     out = []
     for arg in argv:

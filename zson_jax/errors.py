@@ -8,6 +8,18 @@ class UserError(Exception):
     """Bad input from the user (unknown class, malformed file, wrong config value, ...)."""
 
 
+HELP_FLAGS = ("-h", "--help", "help")
+
+
+class HelpRequested(Exception):
+    """`--help` among a command's arguments: `text` (its keys, as config.help_text lists them) is printed
+    after the command module's own description, and the command exits 0."""
+
+    def __init__(self, text: str):
+        super().__init__(text)
+        self.text = text
+
+
 def cli(main):
     """Decorate a command line's main(argv) -> int: a UserError becomes one `error:` line and exit 2."""
     import functools
@@ -17,6 +29,10 @@ def cli(main):
     def wrapped(argv=None) -> int:
         try:
             return main(sys.argv[1:] if argv is None else argv)
+        except HelpRequested as h:
+            doc = (sys.modules[main.__module__].__doc__ or "").strip().split("\n\n")[0]
+            print(f"{doc}\n\n{h.text}")
+            return 0
         except UserError as e:
             print(f"error: {e}", file=sys.stderr)
             if HARD_EXIT:

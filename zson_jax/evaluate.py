@@ -27,7 +27,7 @@ from zson_jax.run import Experiment, atomic_write, load_run
 
 @dataclasses.dataclass
 class EvalConfig:
-    run_dir: str = ""
+    run_dir: str = ""  # a training run's directory
     model: str = ""  # without run_dir: a model without parameters (random)
     split: str = "14_8"  # without run_dir: the split whose classes are evaluated
     out_dir: str = ""  # without run_dir: where eval.json goes (default runs/eval_MODEL_SPLIT)

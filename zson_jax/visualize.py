@@ -33,13 +33,13 @@ STRIP_FRAMES = 8
 
 @dataclasses.dataclass
 class VisConfig:
-    run_dir: str = ""
+    run_dir: str = ""  # a training run's directory
     episode: str = "best"  # an index within the group, or best, worst, random
     group: str = "unseen"  # unseen or seen
     scenes: str = "test"  # test or val: which evaluation list the episode comes from
     checkpoint: int = -1  # -1: the latest
     seed: int = 0  # draws episode=random
-    fps: float = 3.0
+    fps: float = 3.0  # frames per second of the GIF
     out: str = ""  # file prefix; default DIR/episode_<group>_<k>
 
 
