@@ -189,10 +189,11 @@ def _shapes(tree) -> dict:
 def _first_difference(saved: dict, want: dict) -> str | None:
     """What first tells the saved arrays from the wanted ones, in words; None where they agree."""
     name = "/".join
-    for p in sorted(want.keys() - saved.keys()):
-        return f"it lacks {name(p)}"
-    for p in sorted(saved.keys() - want.keys()):
-        return f"it holds {name(p)}, which this config has not"
+    lacks, extra = sorted(want.keys() - saved.keys()), sorted(saved.keys() - want.keys())
+    if lacks:
+        return f"it lacks {name(lacks[0])}"
+    if extra:
+        return f"it holds {name(extra[0])}, which this config has not"
     for p in sorted(want):
         if saved[p] != want[p]:
             (s, sd), (w, wd) = saved[p], want[p]

@@ -24,9 +24,6 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-
-// exp(x) for x <= 0 and NaN (the softmax's shifted scores): Cephes' range reduction and polynomial, written
-// branch-free so that the compiler vectorizes the loops that call it. NaN stays NaN; below -87.3 it is 0.
 constexpr int64_t kMaxD = 8;  // feature size the kernel takes (SSNet: 5)
 constexpr int kLanes = 16;    // rows or keys per block: one AVX-512 vector of float32
 
