@@ -171,8 +171,8 @@ def test_kernel_with_one_side_unbatched_and_refusing_batched_tables(params):
 # --- the self-attention kernel (csrc/attend.cc) -----------------------------------------------------------
 
 def _attention_inputs(params, num_poses, B=64, seed=0):
-    """Queries, keys and values of the real observations of B random poses (SSNet's untrained projections) and
-    a random output cotangent."""
+    """The real observations of B random poses, SSNet's untrained Q, K and V kernels stacked (3, 5, 5) and a
+    random output cotangent."""
     from zson_jax.models.ssnet import SSNet
     from zson_jax.models.layers import lstm_carry
 
@@ -183,23 +183,29 @@ def _attention_inputs(params, num_poses, B=64, seed=0):
     obs = jax.vmap(lambda p, t: E.observe(ep, p, t))(pose, target)
     model = SSNet()
     variables = model.init(jax.random.PRNGKey(seed), lstm_carry(B), obs, jnp.zeros((B, NUM_ACTIONS)))
-    w = variables["params"]
-    q, k, v = (obs @ w[name]["kernel"] * 3.0 for name in ("query", "key", "value"))  # sharper weights than at init
-    return q, k, v, jnp.asarray(rng.normal(size=q.shape).astype(np.float32))
+    w = jnp.stack([variables["params"][name]["kernel"] * 3.0 for name in ("query", "key", "value")])  # sharper
+    return obs, w, jnp.asarray(rng.normal(size=obs.shape).astype(np.float32))
+
+
+def _projected(x, w):  # the XLA formulation, as SSNet's attention=xla path computes it
+    from zson_jax.models.layers import attend
+
+    return attend(x @ w[0], x @ w[1], x @ w[2])
 
 
 def test_attention_kernel_matches_xla_forward_and_backward(params, bank):
-    from zson_jax.models.layers import attend, attend_kernel
+    from zson_jax.models.layers import attend_kernel
 
     assert kernels.attend_unavailable_reason() is None
-    for q, k, v, g in (_attention_inputs(params, bank[0].next_pose.shape[0]),
-                       *(tuple(jnp.asarray(np.random.default_rng(1).normal(size=shape).astype(np.float32) * s)
-                               for s in (2.0, 2.0, 1.0, 1.0))
-                         # SSNet's size, then a last block of 4 rows with d = 3, and fewer rows than one block
-                         for shape in ((32, 93, 5), (4, 20, 3), (2, 7, 8)))):
+    rng = np.random.default_rng(1)
+    rand = lambda *shape: jnp.asarray(rng.normal(size=shape).astype(np.float32))  # noqa: E731
+    # SSNet's size, then a last block of 4 rows with d = 3, and fewer rows than one block
+    cases = [_attention_inputs(params, bank[0].next_pose.shape[0])] + [
+        (rand(b, n, d), rand(3, d, d), rand(b, n, d)) for b, n, d in ((32, 93, 5), (4, 20, 3), (2, 7, 8))]
+    for x, w, g in cases:
         outs = []
-        for f in (attend, attend_kernel):
-            y, vjp = jax.vjp(jax.jit(f), q, k, v)
+        for f in (_projected, attend_kernel):
+            y, vjp = jax.vjp(jax.jit(f), x, w)
             outs.append((y, *vjp(g)))
         # float32 rounding (other summation orders, exp as a polynomial of about 1 ulp), which the real
         # observations' sharp weights amplify to a few 1e-5 of the largest gradient
@@ -208,17 +214,35 @@ def test_attention_kernel_matches_xla_forward_and_backward(params, bank):
 
 
 def test_attention_kernel_under_vmap_and_with_nan(params, bank):
+    """A sweep's members (each its own weights) equal their runs alone bit for bit, in the output and in both
+    gradients; unbatched weights serve every member; a NaN reaches its environment's output only."""
     from zson_jax.models.layers import attend_kernel
 
-    q, k, v, _ = _attention_inputs(params, bank[0].next_pose.shape[0], B=24)
-    whole = jax.jit(attend_kernel)(q, k, v)
-    split = jax.vmap(attend_kernel)(*(x.reshape(3, 8, 93, 5) for x in (q, k, v)))  # a sweep's members
-    np.testing.assert_array_equal(np.asarray(split).reshape(whole.shape), np.asarray(whole))
-    one = jax.vmap(attend_kernel, in_axes=(0, None, None))(q[:4], k[0], v[0])  # one side unbatched
-    np.testing.assert_array_equal(np.asarray(one[2]), np.asarray(jax.jit(attend_kernel)(q[2:3], k[:1], v[:1])[0]))
-    y = jax.jit(attend_kernel)(q.at[5, 7, 2].set(jnp.nan), k, v)  # a NaN reaches its environment's output only
+    x, w, g = _attention_inputs(params, bank[0].next_pose.shape[0], B=24)
+    xs, ws, gs = x.reshape(3, 8, 93, 5), jnp.stack([w, w * 0.5, -w]), g.reshape(3, 8, 93, 5)
+    def value_and_grads(x, w, g):
+        y, vjp = jax.vjp(attend_kernel, x, w)
+        return (y, *vjp(g))
+    members = jax.jit(jax.vmap(value_and_grads))(xs, ws, gs)
+    for i in range(3):
+        alone = jax.jit(value_and_grads)(xs[i], ws[i], gs[i])
+        for a, b in zip(members, alone):
+            np.testing.assert_array_equal(np.asarray(a[i]), np.asarray(b))
+    shared = jax.vmap(attend_kernel, in_axes=(0, None))(xs, w)  # one weight set for every member
+    np.testing.assert_array_equal(np.asarray(shared).reshape(x.shape), np.asarray(jax.jit(attend_kernel)(x, w)))
+    y = jax.jit(attend_kernel)(x.at[5, 7, 2].set(jnp.nan), w)
     bad = np.isnan(np.asarray(y)).any(axis=(1, 2))
     assert bad[5] and bad.sum() == 1
+
+
+def test_ssnet_takes_the_same_parameters_on_either_attention_path():
+    from zson_jax.models.layers import lstm_carry
+    from zson_jax.models.ssnet import SSNet
+
+    B = 4
+    args = (lstm_carry(B), jnp.ones((B, 93, 5)), jnp.zeros((B, NUM_ACTIONS)))
+    a, b = (SSNet(attention=att).init(jax.random.PRNGKey(3), *args) for att in ("xla", "kernel"))
+    chex.assert_trees_all_equal(a, b)
 
 
 def test_training_with_the_attention_kernel_follows_xla(params):

@@ -123,18 +123,22 @@ def _ready(reason_of, what: str) -> None:
         raise RuntimeError(f"{what} unavailable: {reason}")
 
 
-def attend_forward(q, k, v):
-    """softmax(q k^T) v over (..., n, d) float32 arrays (every leading axis a batch of independent rows), and
-    each row's log-sum-exp of its scores, (..., n), from which attend_backward recomputes the weights."""
+def attend_forward(x, w):
+    """softmax(q k^T) v with q, k, v = x w[..., 0], x w[..., 1], x w[..., 2] over (..., n, d) float32 inputs
+    (every leading axis a batch of independent environments) and (..., 3, d, d) weights (leading axes: those
+    of x's first, each weight set for an equal share of the environments), and each row's log-sum-exp of its
+    scores, (..., n), from which attend_backward recomputes the weights."""
     _ready(attend_unavailable_reason, "attention kernel")
-    out = (jax.ShapeDtypeStruct(q.shape, jnp.float32), jax.ShapeDtypeStruct(q.shape[:-1], jnp.float32))
+    out = (jax.ShapeDtypeStruct(x.shape, jnp.float32), jax.ShapeDtypeStruct(x.shape[:-1], jnp.float32))
     call = jax.ffi.ffi_call(ATTEND_FORWARD, out, vmap_method="broadcast_all")
-    return call(q, k, v)
+    return call(x, w)
 
 
-def attend_backward(q, k, v, y, lse, dy):
-    """(dq, dk, dv) of attend_forward at (q, k, v), whose outputs were (y, lse), for the output cotangent dy."""
+def attend_backward(x, w, y, lse, dy):
+    """(dx, dw) of attend_forward at (x, w), whose outputs were (y, lse), for the output cotangent dy; dw
+    summed over each weight set's environments in their order (the same bits for any thread schedule)."""
     _ready(attend_unavailable_reason, "attention kernel")
-    out = jax.ShapeDtypeStruct(q.shape, jnp.float32)
-    call = jax.ffi.ffi_call(ATTEND_BACKWARD, (out, out, out), vmap_method="broadcast_all")
-    return call(q, k, v, y, lse, dy)
+    call = jax.ffi.ffi_call(ATTEND_BACKWARD, (jax.ShapeDtypeStruct(x.shape, jnp.float32),
+                                              jax.ShapeDtypeStruct(w.shape, jnp.float32)),
+                            vmap_method="broadcast_all")
+    return call(x, w, y, lse, dy)

@@ -1,9 +1,11 @@
 // SSNet's self-attention on the CPU, forward and backward, as two XLA FFI kernels (built and loaded by
 // zson_jax/kernels.py; models/layers.py holds the XLA formulation they replace and the custom VJP).
 //
-// y = softmax(q k^T) v over (B, n, d) float32 arrays, one environment at a time: its (n, n) weights, a
-// 93 x 93 block, stay in L1 and are never written to memory, where XLA:CPU runs the same math as batched
-// products with an inner size of 5 at about 10 GFLOP/s. The forward also returns each row's log-sum-exp,
+// y = softmax(q k^T) v with q = x Wq, k = x Wk, v = x Wv over (B, n, d) float32 inputs and (d, d) weights,
+// one environment at a time: its projections and its (n, n) weights, a 93 x 93 block, stay in L1 and are
+// never written to memory, where XLA:CPU runs the same math as batched products with an inner size of 5 at
+// about 10 GFLOP/s; the weights' gradient is summed over each weight set's environments in a fixed order
+// (the same bits for any thread count and schedule). The forward also returns each row's log-sum-exp,
 // from which the backward recomputes the weights in one pass. Every loop runs 16 rows or 16 keys in the
 // vector lanes, so that no sum runs across lanes in the inner loops.
 // The sums run in another order than XLA's and exp is a polynomial (about 1 ulp): results agree with the
@@ -56,11 +58,14 @@ struct Shape {
   int64_t B, n, d, np;  // np: n rounded up to kLanes
 };
 
-// Per-thread scratch: the transposed keys and values of one environment, a block's scores, dq's partial sums.
+// Per-thread scratch, every (d, np) array transposed (a column of d values per row, the padding zero): one
+// environment's input, its projections and their gradients, the input's gradient; a block's scores, dq's
+// partial sums, the rows' dy . y.
 struct Scratch {
-  std::vector<float> kt, vt, pad, s, dqv, dot;
+  std::vector<float> xt, qt, kt, vt, dqt, dkt, dvt, dxt, pad, s, dqv, dot;
   explicit Scratch(const Shape& sh)
-      : kt(sh.d * sh.np), vt(sh.d * sh.np), pad(sh.np, -INFINITY), s(sh.n * kLanes),
+      : xt(sh.d * sh.np), qt(sh.d * sh.np), kt(sh.d * sh.np), vt(sh.d * sh.np), dqt(sh.d * sh.np),
+        dkt(sh.d * sh.np), dvt(sh.d * sh.np), dxt(sh.d * sh.np), pad(sh.np, -INFINITY), s(sh.n * kLanes),
         dqv(sh.n * sh.d * kLanes), dot(sh.n) {
     std::fill(pad.begin(), pad.begin() + sh.n, 0.0f);  // the padded keys score -inf: weight 0
   }
@@ -73,25 +78,46 @@ inline void Transpose(const float* x, float* xt, const Shape& sh) {
     for (int64_t c = 0; c < sh.d; ++c) xt[c * sh.np + j] = x[j * sh.d + c];
 }
 
+// qt, kt, vt = (x w[0])^T, (x w[1])^T, (x w[2])^T from xt: the rows in the lanes, each weight (a dense layer's
+// kernel: in, out) broadcast.
+template <int D>
+void Project(const float* w, Scratch& sc, int64_t np) {
+  float* out[3] = {sc.qt.data(), sc.kt.data(), sc.vt.data()};
+  const float* xt = sc.xt.data();
+  for (int m = 0; m < 3; ++m)
+    for (int o = 0; o < D; ++o) {
+      float* t = out[m] + o * np;
+      const float* wm = w + m * D * D;
+#pragma omp simd
+      for (int64_t j = 0; j < np; ++j) {
+        float a = wm[o] * xt[j];
+        for (int c = 1; c < D; ++c) a += wm[c * D + o] * xt[c * np + j];
+        t[j] = a;
+      }
+    }
+}
+
 // One environment's y and log-sum-exp, kLanes query rows at a time in the lanes and the keys one by one (their
 // D values broadcast): first every key's score and the rows' max (the scores wait in w.s), then the exps and
 // their products with V.
 template <int D>
-void ForwardEnv(const float* q, const float* k, const float* v, float* y, float* lse, Scratch& w,
-                const Shape& sh) {
+void ForwardEnv(float* y, float* lse, Scratch& w, const Shape& sh) {
   constexpr int L = kLanes;
-  const int64_t n = sh.n;
+  const int64_t n = sh.n, np = sh.np;
+  const float *qt = w.qt.data(), *kt = w.kt.data(), *vt = w.vt.data();
   float* S = w.s.data();
   for (int64_t i0 = 0; i0 < n; i0 += L) {
     const int64_t rows = std::min<int64_t>(L, n - i0);
-    float qb[D][L];  // the block's queries, transposed; rows past n score 0 and are not written
-    for (int l = 0; l < L; ++l)
-      for (int c = 0; c < D; ++c) qb[c][l] = l < rows ? q[(i0 + l) * D + c] : 0.0f;
+    float qb[D][L];  // the block's queries; rows past n (the padding) score 0 and are not written
+    for (int c = 0; c < D; ++c)
+#pragma omp simd
+      for (int l = 0; l < L; ++l) qb[c][l] = qt[c * np + i0 + l];
     float m[L];
 #pragma omp simd
     for (int l = 0; l < L; ++l) m[l] = -INFINITY;
     for (int64_t j = 0; j < n; ++j) {
-      const float* kj = k + j * D;
+      float kj[D];
+      for (int c = 0; c < D; ++c) kj[c] = kt[c * np + j];
       float* sj = S + j * L;
 #pragma omp simd
       for (int l = 0; l < L; ++l) {
@@ -108,7 +134,8 @@ void ForwardEnv(const float* q, const float* k, const float* v, float* y, float*
       for (int c = 0; c < D; ++c) acc[c][l] = 0.0f;
     }
     for (int64_t j = 0; j < n; ++j) {
-      const float* vj = v + j * D;
+      float vj[D];
+      for (int c = 0; c < D; ++c) vj[c] = vt[c * np + j];
       const float* sj = S + j * L;
 #pragma omp simd
       for (int l = 0; l < L; ++l) {
@@ -125,18 +152,16 @@ void ForwardEnv(const float* q, const float* k, const float* v, float* y, float*
   }
 }
 
-// One environment's dq, dk, dv, kLanes keys at a time in the lanes: a block's K and V and its dK and dV
-// accumulators stay in registers over all the rows, whose weights come back from the log-sum-exp in one pass;
-// each row's dq waits as D vectors of partial sums (w.dqv) until the last block, then is summed across lanes.
+// One environment's dq, dk, dv (into w.dqt, w.dkt, w.dvt), kLanes keys at a time in the lanes: a block's K
+// and V and its dK and dV accumulators stay in registers over all the rows, whose weights come back from the
+// log-sum-exp in one pass; each row's dq waits as D vectors of partial sums (w.dqv) until the last block, then
+// is summed across lanes.
 template <int D>
-void BackwardEnv(const float* q, const float* k, const float* v, const float* y, const float* lse,
-                 const float* dy, float* dq, float* dk, float* dv, Scratch& w, const Shape& sh) {
+void BackwardEnv(const float* y, const float* lse, const float* dy, Scratch& w, const Shape& sh) {
   constexpr int L = kLanes;
   const int64_t n = sh.n, np = sh.np;
-  Transpose(k, w.kt.data(), sh);
-  Transpose(v, w.vt.data(), sh);
-  const float *kt = w.kt.data(), *vt = w.vt.data(), *pad = w.pad.data();
-  float *dqv = w.dqv.data(), *dots = w.dot.data();
+  const float *qt = w.qt.data(), *kt = w.kt.data(), *vt = w.vt.data(), *pad = w.pad.data();
+  float *dqv = w.dqv.data(), *dots = w.dot.data(), *dqt = w.dqt.data();
   for (int64_t i = 0; i < n; ++i) {  // sum_j p_ij dp_ij = dy_i . y_i
     float a = 0.0f;
     for (int c = 0; c < D; ++c) a += dy[i * D + c] * y[i * D + c];
@@ -156,7 +181,8 @@ void BackwardEnv(const float* q, const float* k, const float* v, const float* y,
 #pragma omp simd
     for (int l = 0; l < L; ++l) pb[l] = pad[j0 + l];
     for (int64_t i = 0; i < n; ++i) {
-      const float* qi = q + i * D;
+      float qi[D];
+      for (int c = 0; c < D; ++c) qi[c] = qt[c * np + i];
       const float* gi = dy + i * D;
       const float li = lse[i], dot = dots[i];
       float* dqi = dqv + i * D * L;
@@ -176,19 +202,52 @@ void BackwardEnv(const float* q, const float* k, const float* v, const float* y,
         }
       }
     }
-    for (int l = 0; l < L && j0 + l < n; ++l)
-      for (int c = 0; c < D; ++c) {
-        dk[(j0 + l) * D + c] = dkb[c][l];
-        dv[(j0 + l) * D + c] = dvb[c][l];
+    for (int c = 0; c < D; ++c)  // the padded keys' lanes hold 0 (their weights are 0)
+#pragma omp simd
+      for (int l = 0; l < L; ++l) {
+        w.dkt[c * np + j0 + l] = dkb[c][l];
+        w.dvt[c * np + j0 + l] = dvb[c][l];
       }
   }
+  std::fill(w.dqt.begin(), w.dqt.end(), 0.0f);
   for (int64_t i = 0; i < n; ++i)
     for (int c = 0; c < D; ++c) {
       float a = 0.0f;
 #pragma omp simd reduction(+ : a)
       for (int l = 0; l < L; ++l) a += dqv[(i * D + c) * L + l];
-      dq[i * D + c] = a;
+      dqt[c * np + i] = a;
     }
+}
+
+// The projections' backward: dx = dq Wq^T + dk Wk^T + dv Wv^T (the rows in the lanes, then written as (n, D)),
+// and this environment's share of each weight's gradient, x^T dq (and dk, dv), into dw (3, D, D).
+template <int D>
+void ProjectBack(const float* w, Scratch& sc, float* dx, float* dw, const Shape& sh) {
+  const int64_t n = sh.n, np = sh.np;
+  const float* g[3] = {sc.dqt.data(), sc.dkt.data(), sc.dvt.data()};
+  const float* xt = sc.xt.data();
+  float* dxt = sc.dxt.data();
+  for (int c = 0; c < D; ++c) {
+    float* t = dxt + c * np;
+#pragma omp simd
+    for (int64_t j = 0; j < np; ++j) {
+      float a = 0.0f;
+      for (int m = 0; m < 3; ++m)
+        for (int o = 0; o < D; ++o) a += w[m * D * D + c * D + o] * g[m][o * np + j];
+      t[j] = a;
+    }
+  }
+  for (int64_t j = 0; j < n; ++j)
+    for (int c = 0; c < D; ++c) dx[j * D + c] = dxt[c * np + j];
+  for (int m = 0; m < 3; ++m)
+    for (int c = 0; c < D; ++c)
+      for (int o = 0; o < D; ++o) {
+        float a = 0.0f;
+        const float *xc = xt + c * np, *go = g[m] + o * np;
+#pragma omp simd reduction(+ : a)
+        for (int64_t j = 0; j < np; ++j) a += xc[j] * go[j];
+        dw[(m * D + c) * D + o] = a;
+      }
 }
 
 // f.template operator()<D>() for the run-time d (1..kMaxD): each size its own unrolled instance.
@@ -248,45 +307,68 @@ ffi::Error ShapeOf(const ffi::Buffer<ffi::F32>& x, Shape* sh) {
   return ffi::Error::Success();
 }
 
-ffi::Error Forward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> v,
+// The weight sets of a call: w holds `sets` of them (3, d, d) each, for consecutive equal shares of the
+// environments (a vmapped sweep's members: broadcast_all puts their axis first on every operand).
+ffi::Error WeightSets(const ffi::Buffer<ffi::F32>& w, const Shape& sh, int64_t* per_set) {
+  const int64_t one = 3 * sh.d * sh.d, sets = w.element_count() / one;
+  if (w.element_count() % one || sets < 1 || sh.B % sets)
+    return ffi::Error::InvalidArgument("attend: w must be (..., 3, d, d), its leading axes those of x's first");
+  *per_set = sh.B / sets;
+  return ffi::Error::Success();
+}
+
+ffi::Error Forward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
                    ffi::ResultBuffer<ffi::F32> y, ffi::ResultBuffer<ffi::F32> lse) {
   Shape sh;
-  if (auto e = ShapeOf(q, &sh); e.failure()) return e;
-  const int64_t m = sh.n * sh.d;
-  if (k.element_count() != sh.B * m || v.element_count() != sh.B * m)
-    return ffi::Error::InvalidArgument("attend: q, k and v differ in shape");
+  if (auto e = ShapeOf(x, &sh); e.failure()) return e;
+  int64_t per;
+  if (auto e = WeightSets(w, sh, &per); e.failure()) return e;
   if (lse->element_count() != sh.B * sh.n) return ffi::Error::InvalidArgument("attend: lse must be (..., n)");
-  const float *qp = q.typed_data(), *kp = k.typed_data(), *vp = v.typed_data();
+  const int64_t m = sh.n * sh.d, n = sh.n, dd3 = 3 * sh.d * sh.d;
+  const float *xp = x.typed_data(), *wp = w.typed_data();
   float *yp = y->typed_data(), *lp = lse->typed_data();
-  const int64_t n = sh.n;
   WithD(sh.d, [&](auto D) {
-    ForEachEnv(pool, sh, [=](int64_t b, Scratch& w) {
-      ForwardEnv<D()>(qp + b * m, kp + b * m, vp + b * m, yp + b * m, lp + b * n, w, sh);
+    ForEachEnv(pool, sh, [=](int64_t b, Scratch& sc) {
+      Transpose(xp + b * m, sc.xt.data(), sh);
+      Project<D()>(wp + (b / per) * dd3, sc, sh.np);
+      ForwardEnv<D()>(yp + b * m, lp + b * n, sc, sh);
     });
   });
   return ffi::Error::Success();
 }
 
-ffi::Error Backward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k,
-                    ffi::Buffer<ffi::F32> v, ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> lse,
-                    ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dq, ffi::ResultBuffer<ffi::F32> dk,
-                    ffi::ResultBuffer<ffi::F32> dv) {
+ffi::Error Backward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
+                    ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> lse, ffi::Buffer<ffi::F32> dy,
+                    ffi::ResultBuffer<ffi::F32> dx, ffi::ResultBuffer<ffi::F32> dw) {
   Shape sh;
-  if (auto e = ShapeOf(q, &sh); e.failure()) return e;
-  const int64_t m = sh.n * sh.d;
-  for (int64_t c : {k.element_count(), v.element_count(), y.element_count(), dy.element_count()})
+  if (auto e = ShapeOf(x, &sh); e.failure()) return e;
+  int64_t per;
+  if (auto e = WeightSets(w, sh, &per); e.failure()) return e;
+  const int64_t m = sh.n * sh.d, n = sh.n, dd3 = 3 * sh.d * sh.d;
+  for (int64_t c : {y.element_count(), dy.element_count()})
     if (c != sh.B * m) return ffi::Error::InvalidArgument("attend: operands differ in shape");
   if (lse.element_count() != sh.B * sh.n) return ffi::Error::InvalidArgument("attend: lse must be (..., n)");
-  const float *qp = q.typed_data(), *kp = k.typed_data(), *vp = v.typed_data(), *yp = y.typed_data(),
-              *lp = lse.typed_data(), *gp = dy.typed_data();
-  float *dqp = dq->typed_data(), *dkp = dk->typed_data(), *dvp = dv->typed_data();
-  const int64_t n = sh.n;
+  const float *xp = x.typed_data(), *wp = w.typed_data(), *yp = y.typed_data(), *lp = lse.typed_data(),
+              *gp = dy.typed_data();
+  float *dxp = dx->typed_data(), *dwp = dw->typed_data();
+  std::vector<float> part(sh.B * dd3);  // each environment's share of dw, summed below in a fixed order
+  float* pp = part.data();
   WithD(sh.d, [&](auto D) {
-    ForEachEnv(pool, sh, [=](int64_t b, Scratch& w) {
+    ForEachEnv(pool, sh, [=](int64_t b, Scratch& sc) {
       const int64_t o = b * m;
-      BackwardEnv<D()>(qp + o, kp + o, vp + o, yp + o, lp + b * n, gp + o, dqp + o, dkp + o, dvp + o, w, sh);
+      const float* wb = wp + (b / per) * dd3;
+      Transpose(xp + o, sc.xt.data(), sh);
+      Project<D()>(wb, sc, sh.np);
+      BackwardEnv<D()>(yp + o, lp + b * n, gp + o, sc, sh);
+      ProjectBack<D()>(wb, sc, dxp + o, pp + b * dd3, sh);
     });
   });
+  for (int64_t set = 0; set < sh.B / per; ++set) {
+    float* out = dwp + set * dd3;
+    std::fill(out, out + dd3, 0.0f);
+    for (int64_t b = set * per; b < (set + 1) * per; ++b)
+      for (int64_t j = 0; j < dd3; ++j) out[j] += pp[b * dd3 + j];
+  }
   return ffi::Error::Success();
 }
 
@@ -295,21 +377,18 @@ ffi::Error Backward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<f
 XLA_FFI_DEFINE_HANDLER_SYMBOL(ZsonAttendForward, Forward,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // q (..., n, d)
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // k
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // v
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // x (..., n, d)
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // w (..., 3, d, d): Wq, Wk, Wv
                                   .Ret<ffi::Buffer<ffi::F32>>()    // y
                                   .Ret<ffi::Buffer<ffi::F32>>());  // lse (..., n): log-sum-exp of each row
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(ZsonAttendBackward, Backward,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // q
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // k
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // v
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // y
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // lse
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // dy
-                                  .Ret<ffi::Buffer<ffi::F32>>()  // dq
-                                  .Ret<ffi::Buffer<ffi::F32>>()  // dk
-                                  .Ret<ffi::Buffer<ffi::F32>>());  // dv
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // x
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // w
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // y
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // lse
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // dy
+                                  .Ret<ffi::Buffer<ffi::F32>>()    // dx
+                                  .Ret<ffi::Buffer<ffi::F32>>());  // dw

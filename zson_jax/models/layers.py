@@ -132,23 +132,35 @@ def _attend_bwd(res, dy):
 
 attend.defvjp(_attend_fwd, _attend_bwd)
 
+class DenseKernel(nn.Module):
+    """The kernel of `nn.Dense(features, use_bias=False)` alone, the same parameter (name, shape, initializer and
+    so its initial values), for a path that applies it inside a custom kernel."""
+    features: int
+
+    @nn.compact
+    def __call__(self, in_features: int):
+        return self.param("kernel", nn.initializers.lecun_normal(), (in_features, self.features), jnp.float32)
+
+
 ATTENTION_IMPLS = ("xla", "kernel")  # the formulation above, or the CPU kernel (csrc/attend.cc)
 
 
 @jax.custom_vjp
-def attend_kernel(q, k, v):
-    """`attend` through the CPU kernel: each environment's weights computed and used in L1, never stored;
-    the backward recomputes them from each row's log-sum-exp. Equal to `attend` to float32 rounding (another order of the sums)."""
+def attend_kernel(x, w):
+    """`attend(x w[0], x w[1], x w[2])` through the CPU kernel, the projections included: x (B, n, d), w
+    (3, d, d) stacked dense kernels. Each environment's projections and weights are computed and used in L1,
+    never stored; the backward recomputes them, the attention weights from each row's log-sum-exp. Equal to the
+    XLA formulation to float32 rounding (another order of the sums)."""
     from zson_jax import kernels
 
-    return kernels.attend_forward(q, k, v)[0]
+    return kernels.attend_forward(x, w)[0]
 
 
-def _attend_kernel_fwd(q, k, v):
+def _attend_kernel_fwd(x, w):
     from zson_jax import kernels
 
-    y, lse = kernels.attend_forward(q, k, v)
-    return y, (q, k, v, y, lse)
+    y, lse = kernels.attend_forward(x, w)
+    return y, (x, w, y, lse)
 
 
 def _attend_kernel_bwd(res, dy):

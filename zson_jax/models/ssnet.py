@@ -7,7 +7,7 @@ import jax.numpy as jnp
 
 from zson_jax.actions import NUM_ACTIONS
 from zson_jax.models.base import ModelOptions, Policy
-from zson_jax.models.layers import HIDDEN, LSTMCell, actor_critic, attend, attend_kernel, lstm_flops
+from zson_jax.models.layers import HIDDEN, DenseKernel, LSTMCell, actor_critic, attend, attend_kernel, lstm_flops
 
 
 class SSNet(Policy):
@@ -22,10 +22,14 @@ class SSNet(Policy):
         Returns (carry, logits (B, 6), value (B,))."""
         if self.self_attention:
             # As released: Q, K, V = Linear(5, 5, no bias); softmax(Q K^T) V, no scaling, residual or norm.
-            q = nn.Dense(5, use_bias=False, name="query")(obs)
-            k = nn.Dense(5, use_bias=False, name="key")(obs)
-            v = nn.Dense(5, use_bias=False, name="value")(obs)
-            x = attend_kernel(q, k, v) if self.attention == "kernel" else attend(q, k, v)
+            if self.attention == "kernel":  # the projections inside the kernel; the same parameters as Dense's
+                w = jnp.stack([DenseKernel(5, name=name)(obs.shape[-1]) for name in ("query", "key", "value")])
+                x = attend_kernel(obs, w)
+            else:
+                q = nn.Dense(5, use_bias=False, name="query")(obs)
+                k = nn.Dense(5, use_bias=False, name="key")(obs)
+                v = nn.Dense(5, use_bias=False, name="value")(obs)
+                x = attend(q, k, v)
         else:
             x = obs
         x = jnp.concatenate([x.reshape(x.shape[0], -1), prev_probs], -1)
