@@ -20,13 +20,26 @@ ROOT = Path(__file__).resolve().parent.parent
 KEEP = ("config.json", "versions.json", "eval.json", "eval_random.json", "metrics.jsonl", "timing.jsonl",
         "eval_scenes=val.json", "eval_random_scenes=val.json")
 TAKE_OFF = 30.0  # final seen SR (%) on the validation scenes above which a seed counts as taken off (random: ~9)
-# Records whose runs took the attention kernel as it was before e3d04e0 (its members at 64 environments, for a
-# sweep): their commands reproduce them bit for bit at 65261c0; today's kernel sums in another order.
-FIRST_KERNEL = ("make_train_quick_14_8_kernel", "recipe_14_8_r4", "recipe_18_4_r1")
-FIRST_KERNEL_NOTE = ("Made with the attention kernel of before e3d04e0 (where its runs took the kernel: 64 "
-                     "environments): the command reproduces it bit for bit at 65261c0; today's kernel agrees with "
-                     "that one to float32 rounding only, so a rerun today drifts apart from the record as any two "
-                     "runs that differ in the last bits do.")
+# Records whose runs took an earlier attention kernel (their members at 64 environments, for the first sweeps):
+# their commands reproduce them bit for bit at the commit named; today's kernel agrees to float32 rounding only.
+EARLIER_KERNEL = {
+    **dict.fromkeys(("make_train_quick_14_8_kernel", "recipe_14_8_r4", "recipe_18_4_r1"),
+                    ("the attention kernel of before e3d04e0 (where its runs took the kernel: 64 environments)",
+                     "65261c0")),
+    **dict.fromkeys([f"make_train_quick_14_8_16x5_kernel_seed{s}" for s in range(3)],
+                    ("the attention kernel of e3d04e0 (the projections outside it)", "2788b7d")),
+}
+
+
+def earlier_kernel_note(name: str) -> list[str]:
+    if name not in EARLIER_KERNEL:
+        return []
+    what, commit = EARLIER_KERNEL[name]
+    return [f"Made with {what}: the command reproduces it bit for bit at {commit}; today's kernel agrees with "
+            f"that one to float32 rounding only, so a rerun today drifts apart from the record as any two runs "
+            f"that differ in the last bits do.", ""]
+
+
 # Short runs of each model of the paper's Table 1 on 14_8 (each at most 30 minutes on the 2 cores).
 SIDE_BY_SIDE = ("make_train_quick_14_8", "quick_zs_baseline_14_8", "quick_mjolnir_14_8")
 
@@ -76,7 +89,7 @@ def seed_tables(runs) -> list[str]:
     for d in runs:
         cfg = from_saved(json.loads((d / "config.json").read_text()))
         key = json.dumps({k: v for k, v in cfg.items() if k not in ("seed", "out_dir", "resume", "observe")},
-                         sort_keys=True)
+                         sort_keys=True) + str(EARLIER_KERNEL.get(d.name, ""))  # same config, another kernel
         groups.setdefault(key, []).append((cfg["seed"], d))
     lines = []
     for members in groups.values():
@@ -236,7 +249,7 @@ def recipe_tables(res: Path) -> list[str]:
                   f"{TAKE_OFF:.0f}% (random actions: about 9%). SR in percent; final (the evaluation at the end) / best "
                   f"of the evaluations during training and the final one; "
                   f"per seed in brackets. Update time: of the program its seeds were vmapped in.", "",
-                  *([FIRST_KERNEL_NOTE, ""] if d.name in FIRST_KERNEL else []),
+                  *earlier_kernel_note(d.name),
                   f"![{d.name}](img/{d.name}.png)", "",
                   "| setting | take off | unseen final / best | seen final / best | update time |",
                   "|---|---|---|---|---|"]
@@ -302,7 +315,7 @@ def main(argv):
         label = models.get(cfg["model"]).label
         overrides = command_keys(cfg)
         lines += [f"## {d.name}", "", f"`python -m zson_jax.train {overrides} out_dir=runs/{d.name}`", "",
-                  *([FIRST_KERNEL_NOTE, ""] if d.name in FIRST_KERNEL else []),
+                  *earlier_kernel_note(d.name),
                   f"{last['episodes']} training episodes, {last['env_steps']} env steps in {secs / 60:.1f} min of "
                   f"update time ({last['env_steps'] / secs:,.0f} env steps/s, 2-core CPU); final running "
                   f"training SR {last['train_SR']:.1f}%.", "",
