@@ -377,11 +377,11 @@ def test_checkpoint_from_before_an_added_field_restores(tmp_path):
     with pytest.raises(UserError, match=r"cannot be restored into this config \(runner/.*: saved float32\[4, .*, "
                                         r"this config float32\[2, "):
         ck.restore(other, {"updates": 0, "episodes": 0, "env_steps": 0})
-    # the same through the command: one line, none of the asyncio tracebacks of orbax's reads left in flight
-    import dataclasses
-    (tmp_path / "config.json").write_text(json.dumps(dataclasses.asdict(
-        parse_overrides(TrainConfig, [*TINY, "num_envs=2"]))))
-    assert_user_error(run("zson_jax.evaluate", f"run_dir={tmp_path}"), "saved float32[4, ")
+    # refused from the saved shapes before any array is read: a read refused mid-way leaves orbax's reads in
+    # flight, whose callbacks print hundreds of lines of asyncio tracebacks at exit
+    ck.mngr.restore = lambda *a, **k: pytest.fail("a mismatched checkpoint was read")
+    with pytest.raises(UserError, match="saved float32.4, "):
+        ck.restore(other, {"updates": 0, "episodes": 0, "env_steps": 0})
     (tmp_path / "checkpoints" / "3" / "default" / "_METADATA").write_text("damaged")
     with pytest.raises(UserError, match="checkpoint 3 cannot be restored into this config .its metadata is unre"):
         ck.restore(template, {"updates": 0, "episodes": 0, "env_steps": 0})
