@@ -132,6 +132,7 @@ def _attend_bwd(res, dy):
 
 attend.defvjp(_attend_fwd, _attend_bwd)
 
+
 class DenseKernel(nn.Module):
     """The kernel of `nn.Dense(features, use_bias=False)` alone, the same parameter (name, shape, initializer and
     so its initial values), for a path that applies it inside a custom kernel."""
