@@ -62,6 +62,8 @@ def assert_user_error(r, msg):
     (["num_envs=0"], "num_envs=0: must be positive"),
     (["total_episodes=-5"], "total_episodes=-5: must be positive"),
     (["lr=0"], "lr=0.0: must be positive"),
+    (["lr_final_scale=2"], "lr_final_scale=2.0: a share of lr, from 0 to 1"),
+    (["lr_decay_episodes=0"], "lr_decay_episodes=0: must be positive"),
     (["model=ssnt"], "unknown model 'ssnt': models are ssnet, zs_baseline, mjolnir, random"),
     (["attention=kernl"], "attention='kernl': must be one of auto, kernel, xla (did you mean: kernel"),
     (["attention_kernel_from=0"], "attention_kernel_from=0: must be positive"),
@@ -188,7 +190,8 @@ def test_reproducible_and_guarded_out_dir(tmp_path):
     assert len(ma.splitlines()) >= 2
     assert_matches_reference(a, "ssnet_reference")
     trained = (a / "eval.json").read_bytes()
-    assert "packages" in json.loads((a / "versions.json").read_text())
+    v = json.loads((a / "versions.json").read_text())
+    assert "packages" in v and v["cpus"] == len(os.sched_getaffinity(0)) and "xla_flags" in v
     # a second run into the same directory without resume is refused; nothing there is touched
     before = {p: p.read_bytes() for p in a.iterdir() if p.is_file()}
     assert_user_error(call("zson_jax.train", *XLA_TINY, "total_episodes=60", f"out_dir={a}"), "already holds a run")
@@ -349,9 +352,9 @@ def test_observe_kernel_without_a_compiler_is_one_error_line(tmp_path):
 
 
 def test_checkpoint_from_before_an_added_field_restores(tmp_path):
-    """A checkpoint written before the environment state gained `hidden` (run.ADDED_FIELDS) restores, the field
-    from the template (no hidden episode), every other leaf as saved; a checkpoint of another shape is still
-    refused with one error."""
+    """A checkpoint written before the environment state gained `hidden` and the runner its episode count
+    (run.ADDED_FIELDS) restores, `hidden` from the template (no hidden episode), the count from the host's,
+    every other leaf as saved; a checkpoint of another shape is still refused with one error."""
     from flax import serialization
 
     from zson_jax.config import parse_overrides, TrainConfig
@@ -361,7 +364,7 @@ def test_checkpoint_from_before_an_added_field_restores(tmp_path):
     ex = Experiment(parse_overrides(TrainConfig, TINY))
     runner = jax.jit(ex.init)(jax.random.PRNGKey(1), ex.hp, ex.env_params)
     old = serialization.to_state_dict(runner)
-    del old["env_state"]["hidden"]
+    del old["env_state"]["hidden"], old["episodes"]
     ck = Checkpoints(tmp_path / "checkpoints")
     host = {"updates": np.asarray(3), "episodes": np.asarray(7), "env_steps": np.asarray(60)}
     ck.mngr.save(3, args=ck.ocp.args.StandardSave({"runner": old, "host": host}))
@@ -369,8 +372,9 @@ def test_checkpoint_from_before_an_added_field_restores(tmp_path):
     template = jax.jit(ex.init)(jax.random.PRNGKey(2), ex.hp, ex.env_params)  # other values, same shapes
     step, state, h = ck.restore(template, {"updates": 0, "episodes": 0, "env_steps": 0})
     assert step == 3 and h == {"updates": 3, "episodes": 7, "env_steps": 60}
-    assert not np.asarray(state.env_state.hidden).any()
-    for a, b in zip(jax.tree.leaves(jax.device_get(state)), jax.tree.leaves(jax.device_get(runner))):
+    assert not np.asarray(state.env_state.hidden).any() and int(state.episodes) == 7
+    for a, b in zip(jax.tree.leaves(jax.device_get(state.replace(episodes=runner.episodes))),
+                    jax.tree.leaves(jax.device_get(runner))):
         np.testing.assert_array_equal(a, b)
     other = jax.jit(Experiment(parse_overrides(TrainConfig, [*TINY, "num_envs=2"])).init)(
         jax.random.PRNGKey(2), ex.hp, ex.env_params)

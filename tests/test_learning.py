@@ -214,3 +214,26 @@ def test_hoisted_weight_gradient_equals_the_per_step_sum(bank):
     chex.assert_trees_all_close(ph, pp, rtol=0, atol=2e-6)
     moved = np.abs(np.asarray(ph["params"]["lstm"]["kernel"] - p0["params"]["lstm"]["kernel"])).max()
     assert moved > 1e-4, moved
+
+
+def test_learning_rate_schedule(small):
+    """lr_at: lr at the start, linear to lr x lr_final_scale at lr_decay_episodes, held after; exactly lr at
+    scale 1 (every run before the schedule). In training the runner counts the episodes the metrics count, and
+    once the rate has reached 0 an update leaves the parameters where they were."""
+    hp = Lr.HParams.make(lr=1e-3, lr_final_scale=0.1, lr_decay_episodes=100)
+    got = [float(hp.lr_at(jnp.asarray(e, jnp.int32))) for e in (0, 50, 100, 1000)]
+    np.testing.assert_allclose(got, [1e-3, 5.5e-4, 1e-4, 1e-4], rtol=1e-6)
+    const = Lr.HParams.make(lr=1e-3)
+    for e in (0, 123_456, 10**7):
+        assert np.asarray(const.lr_at(jnp.asarray(e, jnp.int32))).tobytes() == np.asarray(const.lr).tobytes()
+
+    static, ep = small
+    init, update, chunk, _, _ = Lr.make_train(static)
+    hp = Lr.HParams.make(lr=1e-3, lr_final_scale=0.0, lr_decay_episodes=1)
+    r = jax.jit(init)(jax.random.PRNGKey(0), hp, ep)
+    r, m = jax.jit(chunk, static_argnums=3)(r, hp, ep, 8)  # 40 steps: every episode (30 steps at most) ended
+    assert int(r.episodes) == int(m["episodes"]) >= 4
+    r2, _ = jax.jit(update)(r, hp, ep)
+    chex.assert_trees_all_equal(r2.params, r.params)
+    r3, _ = jax.jit(update)(r, Lr.HParams.make(lr=1e-3), ep)  # the same state at a constant rate moves
+    assert any(np.any(a != b) for a, b in zip(jax.tree.leaves(r3.params), jax.tree.leaves(r.params)))

@@ -108,6 +108,8 @@ def test_custom_splits_in_a_sweep_use_semicolons():
     assert [m.name for m in members] == ["split=Toaster,Laptop", "split=18_4"]
     groups = sweep.programs(sweep.parse(["seed=0,1", "num_envs=4,8", "lr=1e-3,2e-3"])[1])
     assert [len(g) for g in groups] == [4, 4]  # num_envs fixes shapes: two programs of four vmapped members
+    groups = sweep.programs(sweep.parse(["seed=0,1", "lr_final_scale=1,0.1", "lr_decay_episodes=1000,2000"])[1])
+    assert [len(g) for g in groups] == [8]  # the schedule is traced: one program
 
 
 def test_memory_refusal_before_anything_is_written(tmp_path, monkeypatch):

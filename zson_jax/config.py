@@ -29,6 +29,8 @@ class TrainConfig:
     rollout_steps: int = 5  # steps per environment between updates
     total_episodes: int = 900_000  # the paper's budget
     lr: float = 1e-3  # Adam (amsgrad) learning rate
+    lr_final_scale: float = 1.0  # the learning rate at lr_decay_episodes as a share of lr, reached linearly (1: constant)
+    lr_decay_episodes: int = 900_000  # training episodes over which the learning rate falls to lr x lr_final_scale
     gamma: float = 0.99  # discount
     gae_tau: float = 1.0  # GAE lambda (1.0: the released code's n-step returns)
     entropy_coef: float = 0.01  # weight of the policy's entropy bonus
@@ -186,6 +188,10 @@ def validate(cfg):
         if cfg.matmul_dtype not in MATMUL_DTYPES:
             raise UserError(f"matmul_dtype={cfg.matmul_dtype!r}: must be one of {', '.join(MATMUL_DTYPES)}"
                             + closest(cfg.matmul_dtype, MATMUL_DTYPES))
+    if hasattr(cfg, "lr_final_scale") and not 0.0 <= cfg.lr_final_scale <= 1.0:
+        raise UserError(f"lr_final_scale={cfg.lr_final_scale}: a share of lr, from 0 to 1")
+    if hasattr(cfg, "lr_decay_episodes") and not cfg.lr_decay_episodes > 0:
+        raise UserError(f"lr_decay_episodes={cfg.lr_decay_episodes}: must be positive")
     if getattr(cfg, "hide_target", 0.0) != 0.0:
         if not 0.0 <= cfg.hide_target <= 1.0:
             raise UserError(f"hide_target={cfg.hide_target}: a share of the training episodes, from 0 to 1")

@@ -67,13 +67,21 @@ class HParams:
     partial_reward_scale: jax.Array
     partial_reward: jax.Array  # () bool
     hide_target: jax.Array  # () share of training episodes whose target's own row is hidden (env.observe_state)
+    lr_final_scale: jax.Array  # () the learning rate at lr_decay_episodes as a share of lr (1: constant)
+    lr_decay_episodes: jax.Array  # () training episodes over which the learning rate falls linearly to that share
 
     @classmethod
     def make(cls, lr=7e-4, entropy_coef=0.01, value_coef=0.5, gamma=0.99, gae_tau=1.0, partial_reward_scale=1.0,
-             partial_reward=True, hide_target=0.0):
+             partial_reward=True, hide_target=0.0, lr_final_scale=1.0, lr_decay_episodes=900_000):
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(f(lr), f(entropy_coef), f(value_coef), f(gamma), f(gae_tau), f(partial_reward_scale),
-                   jnp.asarray(partial_reward, bool), f(hide_target))
+                   jnp.asarray(partial_reward, bool), f(hide_target), f(lr_final_scale), f(lr_decay_episodes))
+
+    def lr_at(self, episodes: jax.Array) -> jax.Array:
+        """The learning rate after `episodes` training episodes: lr, falling linearly to lr x lr_final_scale at
+        lr_decay_episodes and held there. At lr_final_scale 1 it is lr to the bit (1 - 0 x share)."""
+        share = jnp.minimum(episodes.astype(jnp.float32) / self.lr_decay_episodes, 1.0)
+        return self.lr * (1.0 - (1.0 - self.lr_final_scale) * share)
 
     def on(self, env_params: E.EnvParams) -> E.EnvParams:
         """The environment arrays with the traced settings of the environment."""
@@ -92,6 +100,7 @@ class Runner:
     prev_probs: jax.Array  # (N, 6)
     key: jax.Array
     updates: jax.Array
+    episodes: jax.Array  # () int32: training episodes ended so far (the learning-rate schedule's clock)
 
 
 WEIGHT_GRADS = ("hoisted", "per_step")
@@ -185,7 +194,7 @@ def make_train(static: StaticConfig):
         params = model.init(k_init, carry, obs, jnp.zeros((N, NUM_ACTIONS)), env_params.extra)
         return Runner(params=params, opt_state=tx.init(params), env_state=env_state, obs=obs,
                       first=jnp.ones(N, bool), carry=carry, prev_probs=jnp.zeros((N, NUM_ACTIONS)), key=key,
-                      updates=jnp.zeros((), jnp.int32))
+                      updates=jnp.zeros((), jnp.int32), episodes=jnp.zeros((), jnp.int32))
 
     def update(runner: Runner, hp: HParams, env_params: E.EnvParams):
         env_params = hp.on(env_params)
@@ -251,8 +260,10 @@ def make_train(static: StaticConfig):
         if taps is not None:
             grads = {**grads, "params": hoisted_weight_grads(grads["params"], xh, dz)}
         updates, opt_state = tx.update(grads, runner.opt_state, runner.params)
-        params = optax.apply_updates(runner.params, jax.tree.map(lambda u: -hp.lr * u, updates))
-        r = r.replace(params=params, opt_state=opt_state, updates=runner.updates + 1)
+        lr = hp.lr_at(runner.episodes)
+        params = optax.apply_updates(runner.params, jax.tree.map(lambda u: -lr * u, updates))
+        r = r.replace(params=params, opt_state=opt_state, updates=runner.updates + 1,
+                      episodes=runner.episodes + acc["episodes"].astype(jnp.int32))
         metrics = dict(acc, steps=jnp.asarray(N * T, jnp.float32), loss=loss, policy_loss=pg, value_loss=vl,
                        entropy=ent, grad_norm=optax.tree.norm(grads), updates=jnp.ones((), jnp.float32))
         return r, metrics
@@ -316,7 +327,7 @@ def runner_shardings(runner: Runner, mesh) -> Runner:
                           env_state=every(runner.env_state, batch), obs=every(runner.obs, batch),
                           first=every(runner.first, batch), carry=every(runner.carry, batch),
                           prev_probs=every(runner.prev_probs, batch), key=every(runner.key, replicated),
-                          updates=every(runner.updates, replicated))
+                          updates=every(runner.updates, replicated), episodes=every(runner.episodes, replicated))
 
 
 def shard_runner(runner: Runner, mesh) -> Runner:

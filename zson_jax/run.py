@@ -63,7 +63,7 @@ def sharded(cfg: TrainConfig) -> bool:
 
 def hparams(cfg: TrainConfig) -> Lr.HParams:
     return Lr.HParams.make(cfg.lr, cfg.entropy_coef, cfg.value_coef, cfg.gamma, cfg.gae_tau, cfg.partial_reward_scale,
-                           cfg.partial_reward, cfg.hide_target)
+                           cfg.partial_reward, cfg.hide_target, cfg.lr_final_scale, cfg.lr_decay_episodes)
 
 
 class Experiment:
@@ -106,7 +106,9 @@ class Experiment:
 def versions() -> dict:
     pk = ("jax", "jaxlib", "flax", "optax", "chex", "numpy", "orbax-checkpoint", "omegaconf")
     data = package_path().parent
+    # the bits of a CPU run depend on XLA's thread count (docs/training.md), so what sets it is kept too
     return {"python": platform.python_version(), "platform": platform.platform(),
+            "cpus": len(os.sched_getaffinity(0)), "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "packages": {p: metadata.version(p) for p in pk},
             "data_sha256": {f.name: hashlib.sha256(f.read_bytes()).hexdigest()
                             for f in sorted(data.iterdir()) if f.suffix in (".gz", ".txt", ".tsv", ".json")}}
@@ -170,12 +172,16 @@ class Checkpoints:
             raise refuse(f"its arrays are unreadable: {type(e).__name__}: {str(e).splitlines()[0][:160]}") from None
         tree = _fields(tree, added, template=target) if added else tree
         runner = serialization.from_state_dict(template_runner, tree["runner"])
-        return step, runner, {k: v.item() for k, v in tree["host"].items()}
+        host = {k: v.item() for k, v in tree["host"].items()}
+        if ("runner", "episodes") in added:
+            runner = runner.replace(episodes=jax.numpy.asarray(int(host["episodes"]), jax.numpy.int32))
+        return step, runner, host
 
 
 # Fields added to the checkpointed state since runs were recorded (paths in its state dict), each restored from
-# the template where a checkpoint lacks it: env_state.hidden (hide_target), False in every run before it.
-ADDED_FIELDS = (("runner", "env_state", "hidden"),)
+# the template where a checkpoint lacks it: env_state.hidden (hide_target), False in every run before it;
+# the runner's episode count (the learning-rate schedule's clock), then set from the host's count.
+ADDED_FIELDS = (("runner", "env_state", "hidden"), ("runner", "episodes"))
 
 
 def _shapes(tree) -> dict:
