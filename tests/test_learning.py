@@ -101,12 +101,19 @@ def small(bank):
     return static, ep
 
 
-def test_update_shapes_and_finite(small):
+@pytest.fixture(scope="module")
+def small_update(small):
+    """The small config's jitted update and a runner at its start: one compile for the tests that take them (the
+    hyperparameters are traced, so other values reuse it)."""
     static, ep = small
-    init, update, chunk, train, _ = Lr.make_train(static)
-    r = init(jax.random.PRNGKey(0), Lr.HParams.make(), ep)
+    init, update, _, _, _ = Lr.make_train(static)
+    return jax.jit(update), init(jax.random.PRNGKey(0), Lr.HParams.make(), ep), ep
+
+
+def test_update_shapes_and_finite(small_update):
+    update, r, ep = small_update
     chex.assert_shape(r.obs, (4, 97, 5))
-    r2, m = jax.jit(update)(r, Lr.HParams.make(), ep)
+    r2, m = update(r, Lr.HParams.make(), ep)
     assert set(Lr.METRIC_KEYS) <= set(m)
     assert all(np.isfinite(float(v)) for v in m.values())
     assert int(r2.updates) == 1 and float(m["steps"]) == 20
@@ -216,7 +223,7 @@ def test_hoisted_weight_gradient_equals_the_per_step_sum(bank):
     assert moved > 1e-4, moved
 
 
-def test_learning_rate_schedule(small):
+def test_learning_rate_schedule(small_update):
     """lr_at: lr at the start, linear to lr x lr_final_scale at lr_decay_episodes, held after; exactly lr at
     scale 1 (every run before the schedule). In training the runner counts the episodes the metrics count, and
     once the rate has reached 0 an update leaves the parameters where they were."""
@@ -227,13 +234,14 @@ def test_learning_rate_schedule(small):
     for e in (0, 123_456, 10**7):
         assert np.asarray(const.lr_at(jnp.asarray(e, jnp.int32))).tobytes() == np.asarray(const.lr).tobytes()
 
-    static, ep = small
-    init, update, chunk, _, _ = Lr.make_train(static)
+    update, r, ep = small_update  # the runner does not depend on the hyperparameters
     hp = Lr.HParams.make(lr=1e-3, lr_final_scale=0.0, lr_decay_episodes=1)
-    r = jax.jit(init)(jax.random.PRNGKey(0), hp, ep)
-    r, m = jax.jit(chunk, static_argnums=3)(r, hp, ep, 8)  # 40 steps: every episode (30 steps at most) ended
-    assert int(r.episodes) == int(m["episodes"]) >= 4
-    r2, _ = jax.jit(update)(r, hp, ep)
+    ended = 0
+    for _ in range(8):  # 40 steps: every environment has ended an episode (30 steps at most)
+        r, m = update(r, hp, ep)
+        ended += int(m["episodes"])
+    assert int(r.episodes) == ended >= 4
+    r2, _ = update(r, hp, ep)
     chex.assert_trees_all_equal(r2.params, r.params)
-    r3, _ = jax.jit(update)(r, Lr.HParams.make(lr=1e-3), ep)  # the same state at a constant rate moves
+    r3, _ = update(r, Lr.HParams.make(lr=1e-3), ep)  # the same state at a constant rate moves
     assert any(np.any(a != b) for a, b in zip(jax.tree.leaves(r3.params), jax.tree.leaves(r.params)))
