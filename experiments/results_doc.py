@@ -210,6 +210,16 @@ def curve_tables(res: Path) -> list[str]:
                 lines.append(f"| {m['settings'].get('seed')} | " + " | ".join(f"{x:.1f}" for x in srs)
                              + f" | {best:.1f} | {srs[-1] / best:.2f} |")
             lines.append("")
+        vals = [(m, d / m["dir"] / "eval_scenes=val.json") for m, _, _ in members]
+        if all(f.exists() for _, f in vals):  # `evaluate scenes=val` of the end: comparable with the val studies
+            lines += ["The end on the validation scenes (`python -m zson_jax.evaluate run_dir=<member> scenes=val`, "
+                      "the episode list of the recipe studies), L>=1 SR:", "", "| seed | unseen | seen |",
+                      "|---|---|---|"]
+            for m, f in vals:
+                v = json.loads(f.read_text())
+                lines.append(f"| {m['settings'].get('seed')} | {v['unseen']['L>=1']['SR']:.1f} | "
+                             f"{v['seen']['L>=1']['SR']:.1f} |")
+            lines.append("")
         notes = d / "NOTES.md"
         if notes.exists():
             lines += [notes.read_text().strip(), ""]
@@ -228,6 +238,8 @@ def recipe_tables(res: Path) -> list[str]:
             f = d / m["dir"] / "metrics.jsonl"
             if not f.exists() or not (d / m["dir"] / "eval_scenes=val.json").exists():
                 continue
+            if json.loads((d / m["dir"] / "config.json").read_text()).get("eval_scenes", "test") != "val":
+                continue  # a run that evaluated on the test scenes, with a val evaluation after it (curve_tables)
             evals = [(r["episodes"], r["eval_val"]) for r in map(json.loads, f.read_text().splitlines())
                      if "eval_val" in r]
             final = json.loads((d / m["dir"] / "eval_scenes=val.json").read_text())  # at the end of training
