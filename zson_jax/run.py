@@ -10,6 +10,7 @@ from importlib import metadata
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from zson_jax import env as E
@@ -174,7 +175,7 @@ class Checkpoints:
         runner = serialization.from_state_dict(template_runner, tree["runner"])
         host = {k: v.item() for k, v in tree["host"].items()}
         if ("runner", "episodes") in added:
-            runner = runner.replace(episodes=jax.numpy.asarray(int(host["episodes"]), jax.numpy.int32))
+            runner = runner.replace(episodes=jnp.asarray(int(host["episodes"]), jnp.int32))
         return step, runner, host
 
 
