@@ -277,15 +277,16 @@ def recipe_tables(res: Path) -> list[str]:
                          f"{mean(fin_s):.1f} / {mean(best_s):.1f} {per(fin_s)} | "
                          f"{statistics.mean(s for _, _, s in seeds) / 60:.1f} min |")
         lines.append("")
-        if len(groups) == 1:  # one setting: its unseen SR at every evaluation, seed by seed
+        if len(groups) == 1:  # one setting: its SR at every evaluation, seed by seed
             [(key, seeds)] = groups.items()
             at = [ep for ep, _ in seeds[0][1][:-1]]
-            lines += ["Unseen SR at each evaluation (episodes of seed " + str(seeds[0][0]) + "; the others within a few "
-                      "hundred):", "", "| seed | " + " | ".join(f"{ep:,}" for ep in at) + " | end |",
-                      "|---|" + "---|" * (len(at) + 1)]
-            for seed, e, _ in seeds:
-                lines.append(f"| {seed} | " + " | ".join(f"{v['unseen']['SR']:.1f}" for _, v in e) + " |")
-            lines.append("")
+            for g in ("unseen", "seen"):
+                lines += [f"{g.capitalize()} SR at each evaluation (episodes of seed {seeds[0][0]}; the others within "
+                          "a few hundred):", "", "| seed | " + " | ".join(f"{ep:,}" for ep in at) + " | end |",
+                          "|---|" + "---|" * (len(at) + 1)]
+                for seed, e, _ in seeds:
+                    lines.append(f"| {seed} | " + " | ".join(f"{v[g]['SR']:.1f}" for _, v in e) + " |")
+                lines.append("")
         notes = d / "NOTES.md"  # what the study's author concluded, kept through regeneration
         if notes.exists():
             lines += [notes.read_text().strip(), ""]
