@@ -2,6 +2,7 @@
 
 import json
 import os
+import platform
 import re
 import signal
 import subprocess
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 
 from zson_jax.config import from_saved
+from zson_jax.timing import CPU_FEATURES, cpu_info
 
 # lr=7e-4: the default when the stored references were made
 TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=10",
@@ -131,6 +133,22 @@ def read_run(d: Path):
 
 
 REFERENCE = Path(__file__).parent / "data"
+# A bfloat16 product sums in another order on a CPU without AMX or AVX512-BF16 (XLA's emulated path), so the last
+# digits of bfloat16 runs depend on the CPU: tests/data/cpu=<its features>/ holds a CPU's own files where they
+# differ from tests/data/'s (made on an Intel Xeon with AMX); tests/data/make_cpu_references.sh records them.
+CPU_CLASS = "cpu=" + "-".join(cpu_info()["features"])
+
+
+def reference_file(rel: str) -> Path:
+    own = REFERENCE / CPU_CLASS / rel
+    return own if own.exists() else REFERENCE / rel
+
+
+def assert_equals_reference(path: Path, rel: str):
+    ref = reference_file(rel)
+    assert path.read_bytes() == ref.read_bytes(), (
+        f"{path.name} differs from tests/data/{ref.relative_to(REFERENCE)} on this CPU ({CPU_CLASS}); a CPU "
+        f"without its own references there: record them with tests/data/make_cpu_references.sh")
 
 
 def kill_after_checkpoint(p: subprocess.Popen, ck: Path, step: int, timeout=240):
@@ -147,7 +165,7 @@ def assert_matches_reference(d: Path, name: str):
     """A run's outputs equal, byte for byte, those of the same command at ee98d58 (before the model
     interface): SSNet's recorded runs stay what they were."""
     for f in ("metrics.jsonl", "eval.json", "eval_random.json"):
-        assert (d / f).read_bytes() == (REFERENCE / name / f).read_bytes(), f
+        assert_equals_reference(d / f, f"{name}/{f}")
 
 
 def test_ssnet_ablation_matches_reference(tmp_path):
@@ -192,6 +210,8 @@ def test_reproducible_and_guarded_out_dir(tmp_path):
     trained = (a / "eval.json").read_bytes()
     v = json.loads((a / "versions.json").read_text())
     assert "packages" in v and v["cpus"] == len(os.sched_getaffinity(0)) and "xla_flags" in v
+    assert v["cpu"]["model"] and set(v["cpu"]["features"]) <= set(CPU_FEATURES)
+    assert platform.machine() != "x86_64" or "avx2" in v["cpu"]["features"]  # x86-64 machines since 2013 have it
     # a second run into the same directory without resume is refused; nothing there is touched
     before = {p: p.read_bytes() for p in a.iterdir() if p.is_file()}
     assert_user_error(call("zson_jax.train", *XLA_TINY, "total_episodes=60", f"out_dir={a}"), "already holds a run")

@@ -4,14 +4,13 @@ an ablation sweep runs as one program per code path, and bad input gets one line
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
-from test_cli import TINY, assert_user_error, call, kill_after_checkpoint
+from test_cli import TINY, assert_equals_reference, assert_user_error, call, kill_after_checkpoint
 
 from zson_jax import sweep
 
-REF = Path(__file__).parent / "data" / "sweep_reference"  # tests/data/make_sweep_reference.sh makes it
+# tests/data/sweep_reference: tests/data/make_sweep_reference.sh makes it (per CPU where it differs: test_cli)
 # checkpoint_every does not change what a run computes (the references were made with 2): fewer saves, a faster test
 ARGS = [*(a for a in TINY if not a.startswith(("checkpoint_every=", "lr="))), "checkpoint_every=10",
         "total_episodes=100", "seed=0,1", "lr=7e-4,1e-3"]
@@ -32,9 +31,9 @@ def test_sigkilled_2x2_sweep_resumes_to_the_uninterrupted_files_and_equals_runs_
     assert [m["name"] for m in listing["members"]] == list(NAMES) and len(listing["programs"]) == 1
     for n in NAMES:
         for f in ("metrics.jsonl", "eval.json", "eval_random.json"):  # as the uninterrupted sweep wrote them
-            assert (out / n / f).read_bytes() == (REF / "sweep" / n / f).read_bytes(), (n, f)
+            assert_equals_reference(out / n / f, f"sweep_reference/sweep/{n}/{f}")
         # and the evaluation equals that of the same settings run alone with `python -m zson_jax.train`
-        assert (out / n / "eval.json").read_bytes() == (REF / "single" / n / "eval.json").read_bytes(), n
+        assert_equals_reference(out / n / "eval.json", f"sweep_reference/single/{n}/eval.json")
         cfg = json.loads((out / n / "config.json").read_text())
         assert cfg["out_dir"] == str(out / n) and cfg["total_episodes"] == 100
     # a second sweep into the same directory without resume is refused, nothing touched

@@ -31,7 +31,7 @@ from zson_jax.actions import NUM_ACTIONS
 from zson_jax.config import TrainConfig, parse_overrides
 from zson_jax.errors import UserError, cli
 from zson_jax.run import Experiment
-from zson_jax.timing import best_time, matmul_gflops, timed
+from zson_jax.timing import best_time, cpu_info, matmul_gflops, timed
 
 
 @dataclasses.dataclass
@@ -111,7 +111,7 @@ def main(argv) -> int:
     gf = matmul_gflops(cfg.matmul_size, cfg.repeats)
     gf16 = matmul_gflops(cfg.matmul_size, cfg.repeats, jnp.bfloat16)
     train_sps = steps / train_dt
-    out = {"device": jax.devices()[0].device_kind, "model": cfg.model, "num_envs": N, "rollout_steps": cfg.rollout_steps,
+    out = {"device": jax.devices()[0].device_kind, "cpu": cpu_info()["model"], "model": cfg.model, "num_envs": N, "rollout_steps": cfg.rollout_steps,
            "matmul_dtype": cfg.matmul_dtype, "observe": ("kernel" if E.use_kernel(ecfg) else "xla") if ecfg.observation is E.rows_observation else "-",
            "attention": ex.static.attention if ex.spec.name == "ssnet" and tc.self_attention else "-",
            "weight_grad": cfg.weight_grad,

@@ -21,6 +21,7 @@ from zson_jax.config import RUN_INDEPENDENT, TrainConfig, from_saved, to_dict
 from zson_jax.errors import UserError
 from zson_jax.ithor import package_path
 from zson_jax.scenes import load_bank
+from zson_jax.timing import cpu_info
 from zson_jax.vocab import parse_split
 
 
@@ -109,7 +110,7 @@ def versions() -> dict:
     data = package_path().parent
     # the bits of a CPU run depend on XLA's thread count (docs/training.md), so what sets it is kept too
     return {"python": platform.python_version(), "platform": platform.platform(),
-            "cpus": len(os.sched_getaffinity(0)), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "cpus": len(os.sched_getaffinity(0)), "xla_flags": os.environ.get("XLA_FLAGS", ""), "cpu": cpu_info(),
             "packages": {p: metadata.version(p) for p in pk},
             "data_sha256": {f.name: hashlib.sha256(f.read_bytes()).hexdigest()
                             for f in sorted(data.iterdir()) if f.suffix in (".gz", ".txt", ".tsv", ".json")}}

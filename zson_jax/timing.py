@@ -32,3 +32,22 @@ def matmul_gflops(n: int, repeats: int, dtype=jnp.float32) -> float:
     a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32).astype(dtype)
     _, _, dt = timed(lambda x: jnp.dot(x, x, preferred_element_type=jnp.float32), a, repeats=repeats)
     return 2 * n ** 3 / dt / 1e9
+
+
+# The CPU features that decide how fast (and, through the products' summation order, with which bits) a run goes.
+CPU_FEATURES = ("amx_bf16", "avx512_bf16", "avx512f", "avx2", "fma")
+
+
+def cpu_info() -> dict:
+    """The CPU's model name and which of CPU_FEATURES it has (Linux's /proc/cpuinfo; elsewhere the platform's
+    processor string and no features)."""
+    try:
+        text = open("/proc/cpuinfo").read()
+    except OSError:
+        import platform
+
+        return {"model": platform.processor(), "features": []}
+    fields = dict(ln.split(":", 1) for ln in text.split("\n\n")[0].splitlines() if ":" in ln)
+    fields = {k.strip(): v.strip() for k, v in fields.items()}
+    flags = set(fields.get("flags", "").split())
+    return {"model": fields.get("model name", ""), "features": [f for f in CPU_FEATURES if f in flags]}

@@ -7,7 +7,7 @@ cd "$(dirname "$0")/../.."
 PY=${PY:-.venv/bin/python}
 TINY="split=18_4 num_envs=4 rollout_steps=5 updates_per_call=2 checkpoint_every=2 eval_episodes_per_room=2 total_episodes=100"
 TMP=$(mktemp -d)
-OUT=tests/data/sweep_reference
+OUT=${OUT:-tests/data/sweep_reference}
 rm -rf "$OUT"
 for seed in 0 1; do
   for lr in 7e-4 1e-3; do
