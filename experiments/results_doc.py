@@ -15,6 +15,7 @@ from pathlib import Path
 from zson_jax import models
 from zson_jax.config import RUN_INDEPENDENT, TrainConfig, from_saved
 from zson_jax.evaluation import PAPER, table
+from zson_jax.vocab import eval_scene_sets
 
 ROOT = Path(__file__).resolve().parent.parent
 KEEP = ("config.json", "versions.json", "eval.json", "eval_random.json", "metrics.jsonl", "timing.jsonl",
@@ -238,7 +239,8 @@ def recipe_tables(res: Path) -> list[str]:
             f = d / m["dir"] / "metrics.jsonl"
             if not f.exists() or not (d / m["dir"] / "eval_scenes=val.json").exists():
                 continue
-            if json.loads((d / m["dir"] / "config.json").read_text()).get("eval_scenes", "test") != "val":
+            if "val" not in eval_scene_sets(json.loads((d / m["dir"] / "config.json").read_text()).get("eval_scenes",
+                                                                                                       "test")):
                 continue  # a run that evaluated on the test scenes, with a val evaluation after it (curve_tables)
             evals = [(r["episodes"], r["eval_val"]) for r in map(json.loads, f.read_text().splitlines())
                      if "eval_val" in r]

@@ -66,6 +66,8 @@ def assert_user_error(r, msg):
     (["lr=0"], "lr=0.0: must be positive"),
     (["lr_final_scale=2"], "lr_final_scale=2.0: a share of lr, from 0 to 1"),
     (["lr_decay_episodes=0"], "lr_decay_episodes=0: must be positive"),
+    (["eval_scenes=vall"], "eval_scenes='vall': must be one of test, val (or both, as val+test) (did you mean: val"),
+    (["eval_scenes=val+val"], "eval_scenes='val+val': must be one of test, val (or both, as val+test)"),
     (["model=ssnt"], "unknown model 'ssnt': models are ssnet, zs_baseline, mjolnir, random"),
     (["attention=kernl"], "attention='kernl': must be one of auto, kernel, xla (did you mean: kernel"),
     (["attention_kernel_from=0"], "attention_kernel_from=0: must be positive"),
@@ -295,6 +297,18 @@ def test_resume_on_a_new_directory_with_evaluations_and_changed_run_independent_
     assert len(evals) == 2 and evals[0]["episodes"] >= 150 and evals[1]["episodes"] >= 300
     updates = [json.loads(m)["update"] for m in metrics.splitlines()]
     assert updates == sorted(set(updates))  # no chunk written twice across the resume
+    # eval_scenes=val+test: the same training, and at each evaluation and the end both scene sets, each in the
+    # files and keys a run on one of them writes
+    both = tmp_path / "both"
+    assert call("zson_jax.train", *base, "total_episodes=400", "eval_scenes=val+test", f"out_dir={both}").returncode == 0
+    rows = [json.loads(m) for m in (both / "metrics.jsonl").read_text().splitlines()]
+    assert [r["update"] for r in rows if "eval_val" in r] == [r["update"] for r in rows if "eval" in r] != []
+    assert [{k: v for k, v in r.items() if k != "eval_val"} for r in rows] == [json.loads(m) for m in metrics.splitlines()]
+    assert (both / "eval.json").read_bytes() == (ref / "eval.json").read_bytes()
+    val = json.loads((both / "eval_scenes=val.json").read_text())
+    eps = json.loads((both / "episodes_scenes=val.json").read_text())
+    assert val["unseen"]["L>=1"]["episodes"] + val["seen"]["L>=1"]["episodes"] == len(eps["scene"]) > 0
+    assert (both / "eval_random_scenes=val.json").exists() and (both / "episodes.json").exists()
     # the finished run, its evaluation lost (a kill during it): resume=true evaluates again, same bytes
     own = (d / "eval.json").read_bytes()
     (d / "eval.json").unlink()

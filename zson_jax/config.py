@@ -39,7 +39,7 @@ class TrainConfig:
     updates_per_call: int = 20  # updates per compiled call (one progress-bar tick)
     checkpoint_every: int = 200  # updates between checkpoints
     eval_every: int = 0  # training episodes between evaluations; 0: only at the end
-    eval_scenes: str = "test"  # where a run evaluates: test (the 40 test scenes) or val (to choose hyperparameters)
+    eval_scenes: str = "test"  # where a run evaluates: test (the 40 test scenes), val (to choose hyperparameters), val+test
     eval_episodes_per_room: int = 250  # evaluation episodes per room type and class group (250: the 2,000 of the paper)
     eval_seed: int = 0  # fixes the evaluation episode list
     devices: int = 1  # data parallelism: shard the environments over this many devices of each process (0: all)
@@ -177,11 +177,16 @@ def validate(cfg):
         if hasattr(cfg, k) and getattr(cfg, k) < 0:
             raise UserError(f"{k}={getattr(cfg, k)}: must not be negative")
     for k in ("eval_scenes", "scenes"):
-        from zson_jax.vocab import SCENE_SETS
+        from zson_jax.vocab import SCENE_SETS, eval_scene_sets
 
-        if hasattr(cfg, k) and getattr(cfg, k) not in SCENE_SETS:
-            raise UserError(f"{k}={getattr(cfg, k)!r}: must be one of {', '.join(SCENE_SETS)}"
-                            + closest(getattr(cfg, k), SCENE_SETS))
+        if not hasattr(cfg, k):
+            continue
+        sets = eval_scene_sets(getattr(cfg, k)) if k == "eval_scenes" else (getattr(cfg, k),)
+        bad = [s for s in sets if s not in SCENE_SETS]
+        if bad or len(set(sets)) < len(sets):
+            both = " (or both, as val+test)" if k == "eval_scenes" else ""
+            raise UserError(f"{k}={getattr(cfg, k)!r}: must be one of {', '.join(SCENE_SETS)}{both}"
+                            + (closest(bad[0], SCENE_SETS) if bad else ""))
     if hasattr(cfg, "matmul_dtype"):
         from zson_jax.models.layers import MATMUL_DTYPES
 

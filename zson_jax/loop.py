@@ -29,6 +29,7 @@ from zson_jax import learning as Lr
 from zson_jax.config import TrainConfig
 from zson_jax.errors import UserError
 from zson_jax.run import Checkpoints, Experiment, atomic_write, hparams, sharded
+from zson_jax.vocab import eval_scene_sets
 
 HOST_KEYS = ("updates", "episodes", "env_steps")
 
@@ -226,11 +227,13 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
     if sharded(ex.cfg):  # data parallelism over a `data` mesh axis (see learning.shard_runner)
         runner = Lr.shard_runner(D.host(runner), Lr.data_mesh(ex.cfg.devices or None))
     runner = _resume(members, runner, vmapped, ex)
-    episodes = ex.episodes()
-    tag = EV.scenes_tag(ex.cfg.eval_scenes)  # eval_scenes is shared by a program's members (not swept)
+    # eval_scenes is shared by a program's members (not swept); val+test evaluates on both, each to its own files
+    sets = tuple(sorted(eval_scene_sets(ex.cfg.eval_scenes), key=lambda s: s == "test"))  # test last
+    episodes = {s: ex.episodes(scenes=s) for s in sets}
     for mb in members:
-        if main:
-            EV.save_episodes(mb.out / f"episodes{tag}.json", episodes)
+        for s in sets:
+            if main:
+                EV.save_episodes(mb.out / f"episodes{EV.scenes_tag(s)}.json", episodes[s])
 
     def progress():
         return sum(min(mb.host["episodes"], mb.cfg.total_episodes) for mb in members)
@@ -294,9 +297,10 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
                 if mb.host["episodes"] >= mb.next_eval:
                     if main:
                         state = _member(runner, i) if state is None else state
-                        res = ex.evaluate(D.host(state.params), episodes, seed=mb.cfg.eval_seed)
-                        rec["eval" + ("" if not tag else "_" + ex.cfg.eval_scenes)] = {
-                            g: res[g]["L>=1"] if res[g] else None for g in EV.GROUPS}
+                        for s in sets:
+                            res = ex.evaluate(D.host(state.params), episodes[s], seed=mb.cfg.eval_seed)
+                            rec["eval" + ("" if s == "test" else "_" + s)] = {
+                                g: res[g]["L>=1"] if res[g] else None for g in EV.GROUPS}
                         if watchdog:
                             watchdog.beat()  # the evaluation was progress too
                     mb.next_eval += mb.cfg.eval_every
@@ -342,23 +346,25 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
 
     exit_on_sigint("interrupted during the final evaluation: the checkpoints are saved; rerun with resume=true "
                    "to evaluate")
-    where = "the 40 test scenes" if not tag else f"the {ex.cfg.eval_scenes} scenes"
+    where = " and ".join("the 40 test scenes" if s == "test" else f"the {s} scenes" for s in sets)
     if not main:  # process 0 evaluates; the others wait for it, then end
         D.barrier("evaluated")
         watchdog.stop()
         return {"interrupted": False, "members": members, "results": [None] * len(members), "random": None}
     print(f"compile {prog.compile_s:.1f} s; evaluating on {where} ...", file=sys.stderr)
-    rnd = ex.evaluate({}, episodes, seed=ex.cfg.eval_seed, model="random")  # the same for every member
-    results = []
-    for i, mb in enumerate(members):
-        if mb.failed:
-            results.append(None)
-            continue
-        params = D.host((_member(runner, i) if vmapped else runner).params)
-        res = ex.evaluate(params, episodes, seed=mb.cfg.eval_seed)
-        atomic_write(mb.out / f"eval{tag}.json", json.dumps(res, indent=1))
-        atomic_write(mb.out / f"eval_random{tag}.json", json.dumps(rnd, indent=1))
-        results.append(res)
+    for s in sets:  # the returned (printed) results are the last set's: test's where it is one of them
+        tag = EV.scenes_tag(s)
+        rnd = ex.evaluate({}, episodes[s], seed=ex.cfg.eval_seed, model="random")  # the same for every member
+        results = []
+        for i, mb in enumerate(members):
+            if mb.failed:
+                results.append(None)
+                continue
+            params = D.host((_member(runner, i) if vmapped else runner).params)
+            res = ex.evaluate(params, episodes[s], seed=mb.cfg.eval_seed)
+            atomic_write(mb.out / f"eval{tag}.json", json.dumps(res, indent=1))
+            atomic_write(mb.out / f"eval_random{tag}.json", json.dumps(rnd, indent=1))
+            results.append(res)
     if watchdog:
         D.barrier("evaluated")
         watchdog.stop()

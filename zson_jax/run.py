@@ -22,7 +22,7 @@ from zson_jax.errors import UserError
 from zson_jax.ithor import package_path
 from zson_jax.scenes import load_bank
 from zson_jax.timing import cpu_info
-from zson_jax.vocab import parse_split
+from zson_jax.vocab import eval_scene_sets, parse_split
 
 
 def static_config(cfg: TrainConfig, env_cfg: E.EnvConfig) -> Lr.StaticConfig:
@@ -91,8 +91,9 @@ class Experiment:
             self.init, self.update, self.chunk, self.train, self.model = Lr.make_train(self.static)
 
     def episodes(self, per_room=None, seed=None, scenes=None):
-        """The evaluation episode list on the scene set `scenes` (test or val; default the config's eval_scenes)."""
-        pool = EV.scene_pool(self.bank, scenes or self.cfg.eval_scenes)
+        """The evaluation episode list on the scene set `scenes` (test or val; default the first of the config's
+        eval_scenes)."""
+        pool = EV.scene_pool(self.bank, scenes or eval_scene_sets(self.cfg.eval_scenes)[0])
         return EV.make_episodes(self.bank, self.split, per_room or self.cfg.eval_episodes_per_room,
                                 self.cfg.eval_seed if seed is None else seed, pool)
 

@@ -75,6 +75,12 @@ VAL_SCENES = tuple(s for s in TRAIN_SCENES if int(s[9:]) % 100 > 15)
 SCENE_SETS = ("test", "val")  # evaluation.scene_pool: val is the last quarter of each room's training scenes
 
 
+def eval_scene_sets(value: str) -> tuple[str, ...]:
+    """The scene sets of an eval_scenes value: one of SCENE_SETS, or several joined by '+' (val+test: a run that is
+    chosen on val and reported on test without a second run). Checked by config.validate."""
+    return tuple(value.split("+"))
+
+
 def room_of_scene(scene: str) -> str:
     if scene not in ALL_SCENES:
         raise UserError(f"unknown scene {scene!r}: iTHOR scenes are FloorPlan1-30, 201-230, 301-330, 401-430"
