@@ -1,5 +1,6 @@
 """Where the time of a training update (or of the environment loop) goes: `python experiments/profile_step.py
-[train|env] [num_envs=256] [rollout_steps=20] [matmul_dtype=bfloat16] [attention=kernel] [weight_grad=hoisted] [top=25]` traces one compiled call with jax.profiler and
+[train|env] [num_envs=256] [rollout_steps=20] [matmul_dtype=bfloat16] [attention=kernel] [weight_grad=hoisted]
+[members=1] [repeat=3] [top=25]` traces one compiled call with jax.profiler and
 prints the XLA operations that took longest, summed over the call, with the model or env code they come
 from (the op_name of the optimized HLO). Figures quoted in docs/performance.md."""
 
@@ -11,9 +12,11 @@ import json
 import re
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 
 from zson_jax import env as E
 from zson_jax import learning as Lr
@@ -23,7 +26,7 @@ from zson_jax.vocab import parse_split
 
 
 def compiled_call(what: str, num_envs: int, matmul_dtype: str, rollout_steps: int = 20, attention: str = "kernel",
-                  weight_grad: str = "hoisted"):
+                  weight_grad: str = "hoisted", members: int = 1):
     split = parse_split("14_8")
     bank, _ = load_bank()
     ep = E.make_params(bank, split)
@@ -33,8 +36,14 @@ def compiled_call(what: str, num_envs: int, matmul_dtype: str, rollout_steps: in
                                  matmul_dtype=matmul_dtype, attention=attention, weight_grad=weight_grad)
         init, _, chunk, _, _ = Lr.make_train(static)
         hp = Lr.HParams.make()
-        args = (jax.jit(init)(jax.random.PRNGKey(0), hp, ep), hp, ep)
-        return jax.jit(chunk).lower(*args).compile(), args, num_envs * rollout_steps * 5
+        if members > 1:  # as loop.compile_program builds a sweep's program
+            keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(members))
+            hp = jax.tree.map(lambda x: jnp.stack([x] * members), hp)
+            init, chunk = jax.vmap(init, in_axes=(0, 0, None)), jax.vmap(chunk, in_axes=(0, 0, None))
+            args = (jax.jit(init)(keys, hp, ep), hp, ep)
+        else:
+            args = (jax.jit(init)(jax.random.PRNGKey(0), hp, ep), hp, ep)
+        return jax.jit(chunk).lower(*args).compile(), args, members * num_envs * rollout_steps * 5
 
     env_loop = make_env_loop(ecfg, num_envs, 200)  # what zson_jax.bench measures as env_sps
     args = (jax.random.PRNGKey(0), ep)
@@ -46,8 +55,15 @@ def main(argv):
     kv = dict(a.split("=", 1) for a in argv if "=" in a)
     n, dtype, top = int(kv.get("num_envs", 256)), kv.get("matmul_dtype", "bfloat16"), int(kv.get("top", 25))
     compiled, args, steps = compiled_call(what, n, dtype, int(kv.get("rollout_steps", 20)), kv.get("attention", "kernel"),
-                                    kv.get("weight_grad", "hoisted"))
+                                          kv.get("weight_grad", "hoisted"), int(kv.get("members", 1)))
     jax.block_until_ready(compiled(*args))  # warm-up
+    times = []
+    for _ in range(int(kv.get("repeat", 3))):  # unprofiled, for the call's own time
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t0)
+    best = min(times)
+    print(f"{what}: {best * 1e3:.0f} ms per call (best of {len(times)}), {steps / best:,.0f} env steps/s")
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d, create_perfetto_trace=True):
             jax.block_until_ready(compiled(*args))
