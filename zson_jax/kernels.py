@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from zson_jax.scenes import cache_dir
+from zson_jax.timing import cpu_flags
 
 OBSERVE_TARGET = "zson_observe"
 ATTEND_FORWARD, ATTEND_BACKWARD = "zson_attend_forward", "zson_attend_backward"
@@ -34,16 +35,6 @@ FLAGS = ["-O3", "-std=c++17", "-shared", "-fPIC", "-w"]  # no -march: the cache 
 # the attention's reductions vectorized (omp simd, no OpenMP runtime), its products fused, for this host's vector
 # units (its library is keyed by the CPU's feature flags too, so another host builds its own)
 ATTEND_FLAGS = ["-fopenmp-simd", "-ffp-contract=fast", "-march=native", "-mprefer-vector-width=512"]
-
-
-def _cpu_features() -> bytes:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next((ln for ln in f if ln.startswith("flags")), "").encode()
-    except OSError:
-        import platform
-
-        return platform.processor().encode()
 
 
 def _build(src: Path, extra: tuple[str, ...] = ()) -> Path:
@@ -54,7 +45,7 @@ def _build(src: Path, extra: tuple[str, ...] = ()) -> Path:
         raise RuntimeError(f"no C++ compiler ({cxx!r} not found; set CXX)")
     flags = FLAGS + list(extra)
     key = hashlib.sha256(src.read_bytes() + jaxlib.__version__.encode() + " ".join([cxx] + flags).encode()
-                         + (_cpu_features() if "-march=native" in flags else b""))
+                         + (cpu_flags().encode() if "-march=native" in flags else b""))
     lib = cache_dir() / f"{src.stem}-{key.hexdigest()[:16]}.so"
     if lib.exists():
         return lib

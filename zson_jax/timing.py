@@ -38,16 +38,27 @@ def matmul_gflops(n: int, repeats: int, dtype=jnp.float32) -> float:
 CPU_FEATURES = ("amx_bf16", "avx512_bf16", "avx512f", "avx2", "fma")
 
 
-def cpu_info() -> dict:
-    """The CPU's model name and which of CPU_FEATURES it has (Linux's /proc/cpuinfo; elsewhere the platform's
-    processor string and no features)."""
+def _cpuinfo() -> dict:
+    """The first processor's fields of Linux's /proc/cpuinfo ({} elsewhere)."""
     try:
-        text = open("/proc/cpuinfo").read()
+        with open("/proc/cpuinfo") as f:
+            first = f.read().split("\n\n")[0]
     except OSError:
-        import platform
+        return {}
+    return {k.strip(): v.strip() for k, v in (ln.split(":", 1) for ln in first.splitlines() if ":" in ln)}
 
-        return {"model": platform.processor(), "features": []}
-    fields = dict(ln.split(":", 1) for ln in text.split("\n\n")[0].splitlines() if ":" in ln)
-    fields = {k.strip(): v.strip() for k, v in fields.items()}
-    flags = set(fields.get("flags", "").split())
-    return {"model": fields.get("model name", ""), "features": [f for f in CPU_FEATURES if f in flags]}
+
+def cpu_flags() -> str:
+    """The CPU's feature flags as the kernel lists them (elsewhere the platform's processor string)."""
+    import platform
+
+    return _cpuinfo().get("flags", platform.processor())
+
+
+def cpu_info() -> dict:
+    """The CPU's model name and which of CPU_FEATURES it has."""
+    import platform
+
+    flags = set(cpu_flags().split())
+    return {"model": _cpuinfo().get("model name", platform.processor()),
+            "features": [f for f in CPU_FEATURES if f in flags]}
