@@ -230,9 +230,9 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
     # eval_scenes is shared by a program's members (not swept); val+test evaluates on both, each to its own files
     sets = tuple(sorted(eval_scene_sets(ex.cfg.eval_scenes), key=lambda s: s == "test"))  # test last
     episodes = {s: ex.episodes(scenes=s) for s in sets}
-    for mb in members:
-        for s in sets:
-            if main:
+    if main:
+        for mb in members:
+            for s in sets:
                 EV.save_episodes(mb.out / f"episodes{EV.scenes_tag(s)}.json", episodes[s])
 
     def progress():

@@ -1,9 +1,11 @@
 """Timing helpers shared by the commands and experiments: compile apart from running, best of a few calls,
-the machine's matrix-product rate."""
+the machine's matrix-product rate, the CPU it runs on."""
 
 from __future__ import annotations
 
+import platform
 import time
+from functools import lru_cache
 
 import jax
 import jax.numpy as jnp
@@ -38,8 +40,9 @@ def matmul_gflops(n: int, repeats: int, dtype=jnp.float32) -> float:
 CPU_FEATURES = ("amx_bf16", "avx512_bf16", "avx512f", "avx2", "fma")
 
 
+@lru_cache(maxsize=1)
 def _cpuinfo() -> dict:
-    """The first processor's fields of Linux's /proc/cpuinfo ({} elsewhere)."""
+    """The first processor's fields of Linux's /proc/cpuinfo ({} elsewhere); read once per process."""
     try:
         with open("/proc/cpuinfo") as f:
             first = f.read().split("\n\n")[0]
@@ -50,15 +53,11 @@ def _cpuinfo() -> dict:
 
 def cpu_flags() -> str:
     """The CPU's feature flags as the kernel lists them (elsewhere the platform's processor string)."""
-    import platform
-
     return _cpuinfo().get("flags", platform.processor())
 
 
 def cpu_info() -> dict:
     """The CPU's model name and which of CPU_FEATURES it has."""
-    import platform
-
     flags = set(cpu_flags().split())
     return {"model": _cpuinfo().get("model name", platform.processor()),
             "features": [f for f in CPU_FEATURES if f in flags]}
