@@ -13,7 +13,7 @@ import textwrap
 import time
 
 import pytest
-from test_cli import TINY, read_run
+from test_cli import TINY, read_run, reference_file
 
 CLI_SCRIPT = textwrap.dedent("""
     import contextlib, io, json, signal, sys
@@ -30,18 +30,8 @@ CLI_SCRIPT = textwrap.dedent("""
             code = train.main(list(args))
         signal.signal(signal.SIGINT, signal.default_int_handler)
         return code, e.getvalue()
-    def read(d):
-        return (d / "metrics.jsonl").read_text(), (d / "eval.json").read_text()
     res = {}
     res["straight"] = call(*TINY, "devices=2", "total_episodes=60", f"out_dir={out / 'a'}")[0]
-    # 20 episodes suffice: the one-device program's metrics part from the sharded run's within them
-    res["one_device"] = call(*TINY, "total_episodes=20", f"out_dir={out / 'c'}")[0]
-    one = [json.loads(ln) for ln in read(out / "c")[0].splitlines()]
-    two = [json.loads(ln) for ln in read(out / "a")[0].splitlines()[:len(one)]]
-    res["differs_from_one_device"] = one != two
-    # ... in the last bits only: the same updates, the mesh's reductions summed in another order
-    res["worst_difference"] = max(abs(a[k] - b[k]) / (1e-3 * abs(b[k]) + 1e-5) for a, b in zip(one, two) for k in b)
-    res["same_keys_and_lines"] = len(one) == len(two) > 1 and all(a.keys() == b.keys() for a, b in zip(one, two))
     res["devices=3"] = call(*TINY, "devices=3", f"out_dir={out / 'd'}")
     res["num_envs=5"] = call(*TINY, "devices=2", "num_envs=5", f"out_dir={out / 'e'}")
     print("RESULT " + json.dumps(res))
@@ -76,15 +66,24 @@ def one_error_line(err: str) -> str:
 def test_two_processes_killed_resumed_equal_two_devices(tmp_path):
     """Two processes, one killed mid-run (the other ends with one error line) and both resumed (restored into the
     sharded layout), equal one process on two forced host devices run straight to 60 episodes, bit for bit; that
-    run is its own program (not the one-device one) whose metrics equal the one-device run's to float tolerance (the
-    mesh's reductions sum in another order), and impossible device counts are one error line each."""
+    run is its own program (not the one-device one) whose metrics equal the one-device program's (recorded in
+    tests/data/sweep_reference) to float tolerance (the mesh's reductions sum in another order), and impossible
+    device counts are one error line each."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     r = subprocess.run([sys.executable, "-c", CLI_SCRIPT, str(tmp_path)], capture_output=True, text=True, env=env,
                        timeout=500)
     assert r.returncode == 0 and "RESULT " in r.stdout, r.stderr[-3000:]
     res = json.loads(r.stdout.split("RESULT ", 1)[1])
-    assert res["straight"] == 0 and res["one_device"] == 0 and res["differs_from_one_device"]
-    assert res["same_keys_and_lines"] and res["worst_difference"] <= 1, res["worst_difference"]
+    assert res["straight"] == 0
+    # The one-device program's metrics for these settings, recorded (a sweep member's, which equal its run alone
+    # bit for bit; checkpoint_every does not change them): the two-device run makes the same updates, its mesh's
+    # reductions summed in another order, so it equals them to float tolerance and differs in the last bits.
+    two = [json.loads(ln) for ln in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    ref = reference_file("sweep_reference/sweep/seed=0,lr=7e-4/metrics.jsonl").read_text().splitlines()
+    one = [json.loads(ln) for ln in ref[:len(two)]]
+    assert len(two) > 1 and len(one) == len(two) and all(a.keys() == b.keys() for a, b in zip(one, two))
+    worst = max(abs(a[k] - b[k]) / (1e-3 * abs(b[k]) + 1e-5) for a, b in zip(one, two) for k in b)
+    assert one != two and worst <= 1, worst
     code, err = res["devices=3"]
     assert code == 2 and err.strip() == "error: devices=3: this machine has 2 device(s)", err
     code, err = res["num_envs=5"]

@@ -41,10 +41,10 @@ def test_sigkilled_2x2_sweep_resumes_to_the_uninterrupted_files_and_equals_runs_
 
 
 @pytest.mark.heavy(55)
-def test_ablation_sweep_runs_two_programs_of_six_members(tmp_path):
+def test_ablation_sweep_runs_two_programs_of_four_members(tmp_path):
     out = tmp_path / "abl"
     args = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "eval_episodes_per_room=1",
-            "matmul_dtype=float32", "self_attention=true,false", "partial_reward=true,false", "seed=0,1,2",
+            "matmul_dtype=float32", "self_attention=true,false", "partial_reward=true,false", "seed=0,1",
             f"out_dir={out}"]
     r = call("zson_jax.sweep", *args, "total_episodes=8")
     assert r.returncode == 0, r.stderr[-3000:]
@@ -52,13 +52,13 @@ def test_ablation_sweep_runs_two_programs_of_six_members(tmp_path):
     # a finished sweep extended: every member continues from its last checkpoint to the raised length
     r = call("zson_jax.sweep", *args, "total_episodes=16", "resume=true")
     assert r.returncode == 0, r.stderr[-3000:]
-    assert r.stderr.count("resumed from checkpoint") == 12
+    assert r.stderr.count("resumed from checkpoint") == 8
     for p, n in lines.items():
         assert len((p / "metrics.jsonl").read_text().splitlines()) > n
         assert json.loads((p / "config.json").read_text())["total_episodes"] == 16
     listing = json.loads((out / "sweep.json").read_text())
-    # partial_reward is traced: the four settings make two programs (self-attention on / off) of six members
-    assert len(listing["members"]) == 12 and [len(p["members"]) for p in listing["programs"]] == [6, 6]
+    # partial_reward is traced: the four settings make two programs (self-attention on / off) of four members
+    assert len(listing["members"]) == 8 and [len(p["members"]) for p in listing["programs"]] == [4, 4]
     assert "2 program(s)" in r.stdout
     # the traced flag reaches its member: the same seed with and without the partial reward trains differently
     for sa in ("true", "false"):

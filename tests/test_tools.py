@@ -12,13 +12,13 @@ from test_cli import TINY, assert_user_error, call
 
 @pytest.mark.heavy(35)
 def test_plots_and_pictures_of_a_tiny_run(tmp_path):
-    """One test, so that the run is trained once on one worker: a 100-episode run with evaluations during
-    training, and a two-seed sweep of 30 episodes; then the checks of the plots and the episode pictures."""
-    run, sweep = tmp_path / "run", tmp_path / "sweep"
-    r = call("zson_jax.train", *TINY, "total_episodes=100", "eval_every=50", f"out_dir={run}")
+    """One test, so that the runs are trained once on one worker: a two-seed sweep of 100 episodes with
+    evaluations during training (one program); its seed 0 is the single run whose plots and episode pictures are
+    checked (a member is a run directory like any other), the two seeds the sweep's band."""
+    sweep = tmp_path / "sweep"
+    r = call("zson_jax.sweep", *TINY, "total_episodes=100", "eval_every=50", "seed=0,1", f"out_dir={sweep}")
     assert r.returncode == 0, r.stderr[-2000:]
-    r = call("zson_jax.sweep", *TINY, "total_episodes=30", "seed=0,1", f"out_dir={sweep}")
-    assert r.returncode == 0, r.stderr[-2000:]
+    run = sweep / "seed=0"
     for check in (plot_runs_and_sweeps, plot_bad_input, visualize_writes_one_frame_per_step, visualize_bad_input):
         out = tmp_path / check.__name__
         out.mkdir()

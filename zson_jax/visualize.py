@@ -97,6 +97,7 @@ def render(frames_info: dict, out_prefix: Path, fps: float, bar=None) -> tuple[P
     views: dict[int, tuple] = {}
     images = []
     path_xz = []
+    layout = None
     for t in range(fi["length"]):
         pos, rot, hor = fi["steps"][t]
         if pos not in views:
@@ -152,16 +153,29 @@ def render(frames_info: dict, out_prefix: Path, fps: float, bar=None) -> tuple[P
             fig.text(0.5, 0.02, f"{outcome}: {fi['length']} steps, shortest path L = {fi['L']}, "
                      f"SPL = {fi['spl']:.2f}", ha="center", fontsize=11,
                      color="tab:green" if fi["success"] else "tab:red")
-        fig.tight_layout(rect=(0, 0.05, 1, 1))
+        # the frames share one layout: tight_layout's search, once, was a third of a frame's time
+        if layout is None:
+            fig.tight_layout(rect=(0, 0.05, 1, 1))
+            sp = fig.subplotpars
+            layout = dict(left=sp.left, right=sp.right, bottom=sp.bottom, top=sp.top, wspace=sp.wspace)
+        else:
+            fig.subplots_adjust(**layout)
         fig.canvas.draw()
         images.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()))
         plt.close(fig)
         if bar is not None:
             bar.update(1)
     gif = out_prefix.with_suffix(".gif")
-    images[0].save(gif, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    pick_ = np.unique(np.linspace(0, len(images) - 1, min(STRIP_FRAMES, len(images))).round().astype(int))
+    # One palette for every frame, from the first and the last (the outcome's colours): mapping a frame to it is
+    # several times faster than the median cut PIL runs per frame otherwise, and the frames' colours stay alike.
     w, h = images[0].size
+    both = Image.new("RGB", (w, 2 * h))
+    both.paste(images[0], (0, 0))
+    both.paste(images[-1], (0, h))
+    palette = both.quantize(method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+    pal = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in images]
+    pal[0].save(gif, save_all=True, append_images=pal[1:], duration=int(1000 / fps), loop=0)
+    pick_ = np.unique(np.linspace(0, len(images) - 1, min(STRIP_FRAMES, len(images))).round().astype(int))
     scale = 0.5
     tw, th_ = int(w * scale), int(h * scale)
     cols = min(4, len(pick_))

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Regenerate tests/data/sweep_reference/: four runs made alone with `python -m zson_jax.train` (their eval.json)
 # and the uninterrupted 2 x 2 sweep of the same settings (each member's metrics.jsonl, eval.json,
-# eval_random.json). tests/test_sweep.py compares a killed-and-resumed sweep with both.
+# eval_random.json). tests/test_sweep.py compares a killed-and-resumed sweep with both; tests/test_distributed.py
+# compares a two-device run's metrics with seed=0,lr=7e-4's (the one-device program's).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=${PY:-.venv/bin/python}
