@@ -73,6 +73,18 @@ class Program:
     compile_s: float
 
 
+# The programs this process has compiled, by everything that fixes an executable (the static config, vmapped and
+# the member count, the layout, the arguments' shapes): a later run of the same program in the process (a test
+# suite's runs, an evaluation sweep) skips the trace, the lowering and the compile. The latest few are kept.
+_PROGRAMS: dict = {}
+PROGRAMS_KEPT = 4
+
+
+def _avals(*trees):
+    return tuple((jax.tree.structure(t), tuple((tuple(np.shape(x)), str(x.dtype)) for x in jax.tree.leaves(t)))
+                 for t in trees)
+
+
 def compile_program(cfgs: list[TrainConfig], vmapped: bool, ex: Experiment | None = None, what: str = "") -> Program:
     """Build the experiment and compile its update call from the shapes alone (`jax.eval_shape`), so that the
     memory it needs is known before a byte of the runner exists. With `what` (the program's name in the error
@@ -81,23 +93,31 @@ def compile_program(cfgs: list[TrainConfig], vmapped: bool, ex: Experiment | Non
     if vmapped:
         keys = jnp.stack([jax.random.PRNGKey(c.seed) for c in cfgs])
         hp = jax.tree.map(lambda *x: jnp.stack(x), *[hparams(c) for c in cfgs])
-        init = jax.jit(jax.vmap(ex.init, in_axes=(0, 0, None)))
-        chunk = jax.jit(jax.vmap(ex.chunk, in_axes=(0, 0, None)))
     else:
         keys, hp = jax.random.PRNGKey(cfgs[0].seed), ex.hp
-        init, chunk = jax.jit(ex.init), jax.jit(ex.chunk)
+    # ex.init and ex.chunk are functions of ex.static alone (the scene arrays are arguments)
+    key = (ex.static, vmapped, len(cfgs), sharded(ex.cfg), ex.cfg.devices, ex.cfg.num_processes,
+           _avals(keys, hp, ex.env_params))
+    init, compiled, need = _PROGRAMS.pop(key, (None, None, 0))
+    if init is None:
+        init = jax.jit(jax.vmap(ex.init, in_axes=(0, 0, None))) if vmapped else jax.jit(ex.init)
     shapes = jax.eval_shape(init, keys, hp, ex.env_params)
     if what and not sharded(ex.cfg):  # hopeless sizes fail in a second rather than after the compile
         check_memory(sum(s.size * s.dtype.itemsize for s in jax.tree.leaves(shapes)), what, "its training state alone")
-    if sharded(ex.cfg):  # compiled for the sharded layout the run will use
-        shardings = Lr.runner_shardings(shapes, Lr.data_mesh(ex.cfg.devices or None))
-        shapes = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, shardings)
     t0 = time.perf_counter()
-    compiled = chunk.lower(shapes, hp, ex.env_params).compile()
-    mem = compiled.memory_analysis()
-    need = (mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
-            - mem.alias_size_in_bytes) if mem is not None else 0
-    return Program(ex, list(cfgs), vmapped, keys, hp, init, compiled, int(need), time.perf_counter() - t0)
+    if compiled is None:
+        chunk = jax.jit(jax.vmap(ex.chunk, in_axes=(0, 0, None))) if vmapped else jax.jit(ex.chunk)
+        if sharded(ex.cfg):  # compiled for the sharded layout the run will use
+            shardings = Lr.runner_shardings(shapes, Lr.data_mesh(ex.cfg.devices or None))
+            shapes = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, shardings)
+        compiled = chunk.lower(shapes, hp, ex.env_params).compile()
+        mem = compiled.memory_analysis()
+        need = int(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
+                   - mem.alias_size_in_bytes) if mem is not None else 0
+    _PROGRAMS[key] = (init, compiled, need)
+    while len(_PROGRAMS) > PROGRAMS_KEPT:
+        _PROGRAMS.pop(next(iter(_PROGRAMS)))
+    return Program(ex, list(cfgs), vmapped, keys, hp, init, compiled, need, time.perf_counter() - t0)
 
 
 def check_memory(need: int, what: str, counted: str = "XLA's count of the training call"):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -58,6 +59,14 @@ def attention_impl(cfg: TrainConfig) -> str:
     return "kernel"
 
 
+@functools.lru_cache(maxsize=8)
+def train_functions(static: Lr.StaticConfig):
+    """Lr.make_train's functions, built once per static config in a process: the same function objects, so that
+    jax's trace and compile caches serve every Experiment of that config (evaluate and visualize after training,
+    a test suite's runs)."""
+    return Lr.make_train(static)
+
+
 def sharded(cfg: TrainConfig) -> bool:
     """Whether the run shards its environments over a mesh (several devices, or several processes)."""
     return cfg.devices != 1 or cfg.num_processes > 1
@@ -88,7 +97,7 @@ class Experiment:
         self.static = static_config(cfg, self.env_cfg)
         self.hp = hparams(cfg)
         if self.spec.trainable:
-            self.init, self.update, self.chunk, self.train, self.model = Lr.make_train(self.static)
+            self.init, self.update, self.chunk, self.train, self.model = train_functions(self.static)
 
     def episodes(self, per_room=None, seed=None, scenes=None):
         """The evaluation episode list on the scene set `scenes` (test or val; default the first of the config's
