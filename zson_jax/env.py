@@ -106,8 +106,8 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
     hit = _PARAMS.get(key)
     if hit is None or hit[0] is not bank:  # the bank itself is kept in the entry, so its id is not reused
         hit = _PARAMS.put(key, (bank, _build_params(bank, split, glove_path, train, tables, package)))
-    return hit[1].replace(partial_reward_scale=jnp.asarray(partial_reward_scale, jnp.float32),
-                          partial_reward=jnp.asarray(partial_reward, bool))
+    return hit[1].replace(partial_reward_scale=jax.device_put(np.float32(partial_reward_scale)),
+                          partial_reward=jax.device_put(np.bool_(partial_reward)))
 
 
 def _file_key(path):
@@ -165,8 +165,9 @@ def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, pack
     cos_hidden[target_row[own], own] = 0.0
     cs_max_hidden = view_cs_max(row_of_vocab[det_class], cos_hidden)
     hidden_cs = hidden_row_cs(cos, target_row)
-    dev = lambda x: jnp.asarray(x)  # noqa: E731
-    return EnvParams(bank=jax.tree.map(jnp.asarray, bank), cos=dev(cos), cos_t=dev(np.ascontiguousarray(cos.T)),
+    # device_put, not jnp.asarray: that converts each new shape with a compiled program (26 here, a second)
+    dev = jax.device_put
+    return EnvParams(bank=jax.device_put(bank), cos=dev(cos), cos_t=dev(np.ascontiguousarray(cos.T)),
                      row_of_vocab=dev(row_of_vocab), row_slot=dev(row_slot), slot_feat=dev(slot_feat),
                      det_offset=dev(det_offset), det_row=dev(det_row), det_feat=dev(det_feat),
                      obs_template=dev(obs_template),
@@ -177,9 +178,9 @@ def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, pack
                      room_ids=dev(np.pad(np.flatnonzero(counts), (0, len(ROOM_TYPES) - int((counts > 0).sum())))
                                   .astype(np.int32)),
                      num_rooms=dev(np.int32((counts > 0).sum())),
-                     partial_reward_scale=jnp.asarray(1.0, jnp.float32), partial_reward=jnp.asarray(True),
-                     hide_target=jnp.asarray(0.0, jnp.float32),
-                     extra=jax.tree.map(jnp.asarray, tables(bank, split, glove_path, package)) if tables else {})
+                     partial_reward_scale=dev(np.float32(1.0)), partial_reward=dev(np.bool_(True)),
+                     hide_target=dev(np.float32(0.0)),
+                     extra=dev(tables(bank, split, glove_path, package)) if tables else {})
 
 
 def hidden_row_cs(cos: np.ndarray, own_rows: np.ndarray) -> np.ndarray:

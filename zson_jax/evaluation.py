@@ -186,7 +186,7 @@ def evaluate(params, model: str, opts: models.ModelOptions, env_cfg, env_params,
     if not models.get(model).trainable:  # Random ignores the model options: one compiled evaluator serves all
         opts = models.ModelOptions(num_rows=opts.num_rows)
     fn = make_evaluator(model, opts, env_cfg, trace)
-    ep = {k: jnp.asarray(v) for k, v in episodes.items()}
+    ep = jax.device_put(dict(episodes))  # no conversion program per new episode count, as jnp.asarray runs
     out = jax.device_get(fn(params, env_params, ep, jax.random.key(seed)))
     if trace:
         return np.asarray(out[0]), np.asarray(out[1]), dict(zip(("pose", "action", "reward"), map(np.asarray, out[2])))
