@@ -98,6 +98,7 @@ def test_two_processes_killed_resumed_equal_two_devices(tmp_path):
     while time.time() < deadline and not any(c.name.isdigit() and (c / "commit_success.txt").exists()
                                              for c in (d / "checkpoints").glob("*")):
         time.sleep(0.05)
+    assert time.time() < deadline, "no finished checkpoint within 240 s"
     procs[1].send_signal(signal.SIGKILL)
     t0 = time.time()
     rc, _, err = finish(procs[:1], timeout=120)[0]

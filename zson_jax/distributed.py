@@ -192,12 +192,14 @@ def barrier(name: str):
 
 class Watchdog:
     """A process of the group that stops leaves the others blocked in a collective: a thread that ends this
-    process with one error line when no step made progress for `timeout` seconds."""
+    process with one error line when no step made progress for `timeout` seconds. The clock starts at the first
+    beat (the training loop's start): the compiles and the restore before it take longer than a step, the more
+    so on a loaded machine, and a peer lost there fails its collectives with an error of their own."""
 
     def __init__(self, timeout: float):
         import jax
 
-        self.timeout, self.last, self.stopped = timeout, time.monotonic(), False
+        self.timeout, self.last, self.stopped = timeout, None, False
         self.index = jax.process_index()
         threading.Thread(target=self._watch, daemon=True).start()
 
@@ -210,7 +212,7 @@ class Watchdog:
     def _watch(self):
         while not self.stopped:
             time.sleep(min(1.0, self.timeout / 10))
-            if not self.stopped and time.monotonic() - self.last > self.timeout:
+            if not self.stopped and self.last is not None and time.monotonic() - self.last > self.timeout:
                 print(f"error: process {self.index}: no progress for {self.timeout:.0f} s; another process of the "
                       f"run stopped or cannot be reached (peer_timeout)", file=sys.stderr)
                 sys.stderr.flush()

@@ -277,6 +277,8 @@ def train(prog: Program, outs: list[Path], bar=None) -> dict:
     old_handler = signal.signal(signal.SIGINT, on_sigint)
     files = [(open(mb.metrics_path, "a"), open(mb.out / "timing.jsonl", "a")) if main else (None, None)
              for mb in members]
+    if watchdog:
+        watchdog.beat()  # its clock starts with the training steps
     try:
         while any(mb.active for mb in members) and not interrupted:
             active = np.array([mb.active for mb in members])
