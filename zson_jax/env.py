@@ -167,7 +167,7 @@ def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, pack
     hidden_cs = hidden_row_cs(cos, target_row)
     # device_put, not jnp.asarray: that converts each new shape with a compiled program (26 here, a second)
     dev = jax.device_put
-    return EnvParams(bank=jax.device_put(bank), cos=dev(cos), cos_t=dev(np.ascontiguousarray(cos.T)),
+    return EnvParams(bank=dev(bank), cos=dev(cos), cos_t=dev(np.ascontiguousarray(cos.T)),
                      row_of_vocab=dev(row_of_vocab), row_slot=dev(row_slot), slot_feat=dev(slot_feat),
                      det_offset=dev(det_offset), det_row=dev(det_row), det_feat=dev(det_feat),
                      obs_template=dev(obs_template),

@@ -96,7 +96,7 @@ def compile_program(cfgs: list[TrainConfig], vmapped: bool, ex: Experiment | Non
     else:
         keys, hp = jax.random.PRNGKey(cfgs[0].seed), ex.hp
     # ex.init and ex.chunk are functions of ex.static alone (the scene arrays are arguments)
-    key = (ex.static, vmapped, len(cfgs), sharded(ex.cfg), ex.cfg.devices, ex.cfg.num_processes,
+    key = (ex.static, vmapped, len(cfgs), ex.cfg.devices, ex.cfg.num_processes,  # the two fix sharded(cfg)
            _avals(keys, hp, ex.env_params))
     init, compiled, need = _PROGRAMS.pop(key, (None, None, 0))
     if init is None:
