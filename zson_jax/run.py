@@ -161,6 +161,8 @@ class Checkpoints:
         target = {"runner": serialization.to_state_dict(template_runner),
                   "host": {k: np.asarray(v) for k, v in host_template.items()}}
         def spec(x):  # a sharded template restores sharded (each process reads its shards)
+            if isinstance(x, jax.ShapeDtypeStruct):  # an abstract template (load_run): its shapes and sharding
+                return x
             if isinstance(x, jax.Array):
                 return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
             return jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype)
@@ -182,7 +184,9 @@ class Checkpoints:
             tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(jax.tree.map(spec, older)))
         except Exception as e:  # damaged array files
             raise refuse(f"its arrays are unreadable: {type(e).__name__}: {str(e).splitlines()[0][:160]}") from None
-        tree = _fields(tree, added, template=target) if added else tree
+        if added:  # the added fields' values before they existed: False / 0 (ADDED_FIELDS), also from an abstract template
+            tree = _fields(tree, added, template=jax.tree.map(
+                lambda x: np.zeros(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct) else x, target))
         runner = serialization.from_state_dict(template_runner, tree["runner"])
         host = {k: v.item() for k, v in tree["host"].items()}
         if ("runner", "episodes") in added:
@@ -250,7 +254,10 @@ def load_run(run_dir: Path, checkpoint: int = -1):
         raise UserError(f"no checkpoint in {run_dir / 'checkpoints'}")
     if checkpoint >= 0 and checkpoint not in steps:
         raise UserError(f"checkpoint={checkpoint} not found; available: {', '.join(map(str, steps))}")
-    runner = jax.jit(ex.init)(jax.random.PRNGKey(cfg.seed), ex.hp, ex.env_params)
+    # the runner's shapes alone, as the template the checkpoint is read into: no compile of init
+    one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    runner = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=one),
+                          jax.eval_shape(ex.init, jax.random.PRNGKey(cfg.seed), ex.hp, ex.env_params))
     step, runner, _ = ckpt.restore(runner, {"updates": 0, "episodes": 0, "env_steps": 0},
                                    checkpoint if checkpoint >= 0 else None)
     return cfg, ex, list(steps), step, runner
