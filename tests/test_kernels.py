@@ -97,19 +97,26 @@ def test_step_is_the_same_with_either_path(params):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-@pytest.mark.heavy(15)
-def test_training_is_bit_identical_with_either_path(params):
+@pytest.mark.heavy(25)
+def test_training_is_bit_identical_with_either_observation_path_and_follows_xla_with_the_attention_kernel(params):
+    """Three updates of 16 environments from the same key, three programs: the observation kernel against XLA's
+    observation (both with XLA's attention) bit for bit; then the attention kernel against XLA's attention (both
+    with the observation kernel), whose parameters differ by float32 rounding only."""
     ep = params["14_8"]
-    out = []
-    for observe in ("xla", "kernel"):
+    out = {}
+    for observe, attention in (("xla", "xla"), ("kernel", "xla"), ("kernel", "kernel")):
         static = Lr.StaticConfig(env=E.EnvConfig(num_rows=93, observe=observe), num_envs=16, rollout_steps=10,
-                                 updates_per_call=3)
+                                 updates_per_call=3, attention=attention)
         init, _, chunk, _, _ = Lr.make_train(static)
         hp = Lr.HParams.make(lr=1e-3)
         runner, metrics = jax.jit(chunk)(jax.jit(init)(jax.random.PRNGKey(0), hp, ep), hp, ep)
-        out.append((runner.params, runner.obs, metrics))
-    for x, y in zip(jax.tree.leaves(out[0]), jax.tree.leaves(out[1])):
+        out[observe, attention] = (runner.params, runner.obs, metrics)
+    for x, y in zip(jax.tree.leaves(out["xla", "xla"]), jax.tree.leaves(out["kernel", "xla"])):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    (p_x, _, m_x), (p_k, _, m_k) = out["kernel", "xla"], out["kernel", "kernel"]
+    chex.assert_trees_all_close(p_k, p_x, rtol=1e-4, atol=1e-6)
+    chex.assert_trees_all_close(m_k["loss"], m_x["loss"], rtol=1e-4)
+    assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in zip(jax.tree.leaves(p_k), jax.tree.leaves(p_x)))
 
 
 FALLBACK = textwrap.dedent("""
@@ -243,21 +250,6 @@ def test_ssnet_takes_the_same_parameters_on_either_attention_path():
     args = (lstm_carry(B), jnp.ones((B, 93, 5)), jnp.zeros((B, NUM_ACTIONS)))
     a, b = (SSNet(attention=att).init(jax.random.PRNGKey(3), *args) for att in ("xla", "kernel"))
     chex.assert_trees_all_equal(a, b)
-
-
-def test_training_with_the_attention_kernel_follows_xla(params):
-    ep = params["14_8"]
-    out = []
-    for attention in ("xla", "kernel"):
-        static = Lr.StaticConfig(env=E.EnvConfig(num_rows=93), num_envs=16, rollout_steps=10, updates_per_call=3,
-                                 attention=attention)
-        init, _, chunk, _, _ = Lr.make_train(static)
-        hp = Lr.HParams.make(lr=1e-3)
-        runner, metrics = jax.jit(chunk)(jax.jit(init)(jax.random.PRNGKey(0), hp, ep), hp, ep)
-        out.append((runner.params, metrics["loss"]))
-    # three updates later the parameters differ from the XLA path's by float32 rounding only
-    chex.assert_trees_all_close(out[1][0], out[0][0], rtol=1e-4, atol=1e-6)
-    chex.assert_trees_all_close(out[1][1], out[0][1], rtol=1e-4)
 
 
 def test_attention_auto_takes_the_kernel_from_attention_kernel_from():

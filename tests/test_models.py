@@ -256,8 +256,10 @@ def eight_scenes(tmp_path_factory):
 
 @pytest.mark.parametrize("name", ["ssnet", "zs_baseline", "mjolnir"])
 def test_short_training_run_per_model(bank, eight_scenes, name):
-    """Three updates through make_train: finite losses, parameters that move, the model's observation shape
-    (ZS-Baseline on eight scenes: its view grids of the 120 would take this test half a minute)."""
+    """Two updates through make_train: finite losses, parameters that move, the model's observation shape
+    (ZS-Baseline on eight scenes: its view grids of the 120 would take this test half a minute). The static
+    config is the command line's of test_cli.TINY (bfloat16, 2 updates per call), so that the compiled programs
+    are the ones its runs of the same model compile (the suite's compilation cache shares them)."""
     split = parse_split("18_4")
     spec = models.get(name)
     if name == "zs_baseline":
@@ -266,11 +268,12 @@ def test_short_training_run_per_model(bank, eight_scenes, name):
     else:
         b, _ = bank
         ep = E.make_params(b, split, tables=spec.tables)
-    static = Lr.StaticConfig(env=E.EnvConfig(num_rows=len(split.rows)), model=name, num_envs=4, rollout_steps=5)
+    static = Lr.StaticConfig(env=E.EnvConfig(num_rows=len(split.rows)), model=name, num_envs=4, rollout_steps=5,
+                             updates_per_call=2, matmul_dtype="bfloat16")
     init, update, chunk, train, _ = Lr.make_train(static)
     r0 = jax.jit(init)(jax.random.PRNGKey(0), Lr.HParams.make(lr=1e-3), ep)
-    r, m = jax.jit(chunk, static_argnums=3)(r0, Lr.HParams.make(lr=1e-3), ep, 3)
-    assert int(r.updates) == 3 and float(m["steps"]) == 60
+    r, m = jax.jit(chunk)(r0, Lr.HParams.make(lr=1e-3), ep)
+    assert int(r.updates) == 2 and float(m["steps"]) == 40
     assert all(np.isfinite(float(v)) for v in m.values())
     moved = jax.tree.map(lambda a, c: bool(jnp.any(a != c)), r0.params, r.params)
     assert all(jax.tree.leaves(moved)), moved

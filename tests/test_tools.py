@@ -7,18 +7,27 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from test_cli import TINY, assert_user_error, call
+from test_cli import TINY, assert_user_error, call, reference_file
+from test_sweep import ARGS as SWEEP_ARGS
+from test_sweep import NAMES as SWEEP_NAMES
 
 
 @pytest.mark.heavy(35)
 def test_plots_and_pictures_of_a_tiny_run(tmp_path):
-    """One test, so that the runs are trained once on one worker: a two-seed sweep of 100 episodes with
-    evaluations during training (one program); its seed 0 is the single run whose plots and episode pictures are
-    checked (a member is a run directory like any other), the two seeds the sweep's band."""
+    """One test, so that the runs are trained once on one worker: test_sweep's 2 x 2 sweep (its compiled
+    programs, shared through the suite's compilation cache) with evaluations during training, which leave its
+    training as recorded; its member seed=0,lr=7e-4 is the single run whose plots and episode pictures are
+    checked (a member is a run directory like any other), the sweep's seeds the bands."""
     sweep = tmp_path / "sweep"
-    r = call("zson_jax.sweep", *TINY, "total_episodes=100", "eval_every=50", "seed=0,1", f"out_dir={sweep}")
+    r = call("zson_jax.sweep", *SWEEP_ARGS, "eval_every=50", f"out_dir={sweep}")
     assert r.returncode == 0, r.stderr[-2000:]
-    run = sweep / "seed=0"
+    for n in SWEEP_NAMES:
+        rows = [json.loads(ln) for ln in (sweep / n / "metrics.jsonl").read_text().splitlines()]
+        ref = [json.loads(ln) for ln in reference_file(f"sweep_reference/sweep/{n}/metrics.jsonl").read_text()
+               .splitlines()]
+        assert [{k: v for k, v in row.items() if k != "eval"} for row in rows] == ref, n
+        assert sum("eval" in row for row in rows) == 2, n
+    run = sweep / SWEEP_NAMES[0]
     for check in (plot_runs_and_sweeps, plot_bad_input, visualize_writes_one_frame_per_step, visualize_bad_input):
         out = tmp_path / check.__name__
         out.mkdir()
@@ -44,8 +53,9 @@ def plot_runs_and_sweeps(tiny_run, tmp_path):
         png_size(out)
     from zson_jax.plot import curves, eval_series, read_metrics
 
-    [entry] = curves([sweep])  # the two seeds of the sweep form one entry
-    assert sorted(s for s, _ in entry["seeds"]) == ["0", "1"]
+    entries = curves([sweep])  # the two seeds of each learning rate form one entry
+    assert [e["label"] for e in entries] == ["lr=7e-4", "lr=1e-3"]
+    assert all(sorted(s for s, _ in e["seeds"]) == ["0", "1"] for e in entries)
     evals = eval_series(read_metrics(run), "episodes")
     assert {k[:2] for k in evals} == {("eval", "unseen"), ("eval", "seen")}
     assert len(evals[("eval", "seen", "SR")][0]) == 2  # at 50 and 100 episodes
