@@ -396,7 +396,7 @@ def test_checkpoint_from_before_an_added_field_restores(tmp_path):
 
     from zson_jax.config import parse_overrides, TrainConfig
     from zson_jax.errors import UserError
-    from zson_jax.run import Checkpoints, Experiment
+    from zson_jax.run import Checkpoints, Experiment, abstract_runner
 
     ex = Experiment(parse_overrides(TrainConfig, TINY))
     runner = jax.jit(ex.init)(jax.random.PRNGKey(1), ex.hp, ex.env_params)
@@ -412,6 +412,10 @@ def test_checkpoint_from_before_an_added_field_restores(tmp_path):
     assert not np.asarray(state.env_state.hidden).any() and int(state.episodes) == 7
     for a, b in zip(jax.tree.leaves(jax.device_get(state.replace(episodes=runner.episodes))),
                     jax.tree.leaves(jax.device_get(runner))):
+        np.testing.assert_array_equal(a, b)
+    # the same into the runner's shapes alone (what evaluate and visualize restore into): the same state
+    _, abstract, _ = ck.restore(abstract_runner(ex), {"updates": 0, "episodes": 0, "env_steps": 0})
+    for a, b in zip(jax.tree.leaves(jax.device_get(abstract)), jax.tree.leaves(jax.device_get(state))):
         np.testing.assert_array_equal(a, b)
     other = jax.jit(Experiment(parse_overrides(TrainConfig, [*TINY, "num_envs=2"])).init)(
         jax.random.PRNGKey(2), ex.hp, ex.env_params)

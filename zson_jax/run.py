@@ -238,6 +238,14 @@ def _fields(tree: dict, paths, template: dict | None = None) -> dict:
     return out
 
 
+def abstract_runner(ex: Experiment):
+    """The runner's shapes on the one device (jax.eval_shape of init), the template a checkpoint is read into
+    where no runner exists yet (evaluate, visualize): no compile of init."""
+    one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=one),
+                        jax.eval_shape(ex.init, jax.random.PRNGKey(ex.cfg.seed), ex.hp, ex.env_params))
+
+
 def load_run(run_dir: Path, checkpoint: int = -1):
     """A training run's directory -> (config, Experiment, its checkpoint steps, the restored step, the runner at
     that step; -1: the latest). UserError for a directory that holds no run or no such checkpoint."""
@@ -254,11 +262,7 @@ def load_run(run_dir: Path, checkpoint: int = -1):
         raise UserError(f"no checkpoint in {run_dir / 'checkpoints'}")
     if checkpoint >= 0 and checkpoint not in steps:
         raise UserError(f"checkpoint={checkpoint} not found; available: {', '.join(map(str, steps))}")
-    # the runner's shapes alone, as the template the checkpoint is read into: no compile of init
-    one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    runner = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=one),
-                          jax.eval_shape(ex.init, jax.random.PRNGKey(cfg.seed), ex.hp, ex.env_params))
-    step, runner, _ = ckpt.restore(runner, {"updates": 0, "episodes": 0, "env_steps": 0},
+    step, runner, _ = ckpt.restore(abstract_runner(ex), {"updates": 0, "episodes": 0, "env_steps": 0},
                                    checkpoint if checkpoint >= 0 else None)
     return cfg, ex, list(steps), step, runner
 
