@@ -184,7 +184,7 @@ class Checkpoints:
             tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(jax.tree.map(spec, older)))
         except Exception as e:  # damaged array files
             raise refuse(f"its arrays are unreadable: {type(e).__name__}: {str(e).splitlines()[0][:160]}") from None
-        if added:  # the added fields' values from before they existed, False / 0 (ADDED_FIELDS), for an abstract template
+        if added:  # the added fields before they existed: False / 0 (ADDED_FIELDS), also for an abstract template
             tree = _fields(tree, added, template=jax.tree.map(
                 lambda x: np.zeros(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct) else x, target))
         runner = serialization.from_state_dict(template_runner, tree["runner"])
