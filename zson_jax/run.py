@@ -184,9 +184,7 @@ class Checkpoints:
             tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(jax.tree.map(spec, older)))
         except Exception as e:  # damaged array files
             raise refuse(f"its arrays are unreadable: {type(e).__name__}: {str(e).splitlines()[0][:160]}") from None
-        if added:  # the added fields before they existed: False / 0 (ADDED_FIELDS), also for an abstract template
-            tree = _fields(tree, added, template=jax.tree.map(
-                lambda x: np.zeros(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct) else x, target))
+        tree = _fields(tree, added, template=target) if added else tree
         runner = serialization.from_state_dict(template_runner, tree["runner"])
         host = {k: v.item() for k, v in tree["host"].items()}
         if ("runner", "episodes") in added:
@@ -224,7 +222,8 @@ def _first_difference(saved: dict, want: dict) -> str | None:
 
 
 def _fields(tree: dict, paths, template: dict | None = None) -> dict:
-    """`tree` (nested dicts, copied along the paths) without the leaves at `paths`, or with the template's there."""
+    """`tree` (nested dicts, copied along the paths) without the leaves at `paths`, or with the template's there
+    (zeros where the template is abstract: the added fields' values before they existed, ADDED_FIELDS)."""
     out = dict(tree)
     for path in paths:
         node, src = out, template
@@ -234,7 +233,8 @@ def _fields(tree: dict, paths, template: dict | None = None) -> dict:
         if src is None:
             node.pop(path[-1], None)
         else:
-            node[path[-1]] = src[path[-1]]
+            x = src[path[-1]]
+            node[path[-1]] = np.zeros(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct) else x
     return out
 
 
