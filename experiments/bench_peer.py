@@ -1,9 +1,14 @@
 """zson_jax's training throughput beside the batched PyTorch peer, alternately in one window:
-`python experiments/bench_peer.py [--sizes 16,64,256,1024] [--seconds 20] [--rounds 2] [--peer FILE]`.
+`python experiments/bench_peer.py [--sizes 16,64,256,1024] [--seconds 20] [--rounds 2] [--peer-dtypes auto|bf16,f32|f32]
+[--peer FILE]`.
 
 For each size, zson_jax's `python -m zson_jax.bench num_envs=N` (SSNet, 20-step rollouts, bfloat16 LSTM
-product) and the peer `torch_a2c_batched.py N 20 SECONDS bf16 eager` (../shared/peers: the same SSNet and
-update in plain PyTorch, bfloat16 autocast) run one after the other, `rounds` times, best of each kept.
+product) and the peer `torch_a2c_batched.py N 20 SECONDS DTYPE eager` (../shared/peers: the same SSNet and
+update in plain PyTorch, bfloat16 autocast or float32) run one after the other, `rounds` times, best of each
+kept. The ratio is against the faster of the peer's precisions. `auto` runs the peer in bfloat16 and float32
+where the CPU has bfloat16 units (AMX or AVX-512 BF16), in float32 only elsewhere: without them PyTorch's
+bfloat16 autocast crawls (AMD Zen 3: 3 warm-up updates at 1,024 environments ran past 6 minutes), and a
+PyTorch user there would run float32.
 PyTorch is installed into a side environment (~/.cache/zson_jax/torch-peer-venv), never the project's.
 Writes the table, with the float32 and bfloat16 matrix-product rates the bench measured in the same run,
 between the markers of docs/performance.md's section "Against the PyTorch peer", and prints it.
@@ -28,7 +33,8 @@ def torch_python() -> Path:
     py = VENV / "bin" / "python"
     if not (py.exists() and subprocess.run([py, "-c", "import torch"], capture_output=True).returncode == 0):
         subprocess.run([sys.executable, "-m", "venv", str(VENV)], check=True)
-        subprocess.run([py, "-m", "pip", "install", "-q", "numpy", "torch"], check=True)
+        # 2.13.0 is the CPU build this machine keeps on disk; a bare `torch` would download a CUDA build of GBs
+        subprocess.run([py, "-m", "pip", "install", "-q", "numpy", "torch==2.13.0"], check=True)
     return py
 
 
@@ -38,8 +44,8 @@ def ours(n: int) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def peer(py: Path, script: Path, n: int, seconds: float) -> tuple[float, str]:
-    r = subprocess.run([py, str(script), str(n), "20", str(seconds), "bf16", "eager"], capture_output=True,
+def peer(py: Path, script: Path, n: int, seconds: float, dtype: str) -> tuple[float, str]:
+    r = subprocess.run([py, str(script), str(n), "20", str(seconds), dtype, "eager"], capture_output=True,
                        text=True, check=True)
     out = r.stdout.strip().splitlines()[-1]
     return float(re.search(r"SPS=(\d+)", out).group(1)), out
@@ -50,31 +56,47 @@ def main():
     ap.add_argument("--sizes", default="16,64,256,1024")
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--peer-dtypes", default="auto")
     ap.add_argument("--peer", default=str(ROOT.parent / "shared" / "peers" / "torch_a2c_batched.py"))
     args = ap.parse_args()
     py = torch_python()
     version = subprocess.run([py, "-c", "import torch; print(torch.__version__)"], capture_output=True,
                              text=True).stdout.strip()
+    dtypes = args.peer_dtypes.split(",")
+    if args.peer_dtypes == "auto":
+        flags = subprocess.run([sys.executable, "-c", "from zson_jax.timing import cpu_flags; print(cpu_flags())"],
+                               capture_output=True, text=True).stdout.split()
+        dtypes = ["bf16", "f32"] if {"amx_bf16", "avx512_bf16"} & set(flags) else ["f32"]
     rows, rates = [], []
     for n in map(int, args.sizes.split(",")):
-        best_ours, best_peer, mfu = 0.0, 0.0, 0.0
+        best_ours, mfu, mfu32 = 0.0, 0.0, 0.0
+        best_peer = {d: 0.0 for d in dtypes}
         for _ in range(args.rounds):
             o = ours(n)
             if o["train_sps"] > best_ours:
-                best_ours, mfu = o["train_sps"], o["mfu_bf16"]
+                best_ours, mfu, mfu32 = o["train_sps"], o["mfu_bf16"], o["mfu"]
             rates.append((o["matmul_gflops"], o["matmul_bf16_gflops"]))
-            best_peer = max(best_peer, peer(py, Path(args.peer), n, args.seconds)[0])
-        rows.append((n, best_ours, best_peer, mfu))
+            for d in dtypes:
+                best_peer[d] = max(best_peer[d], peer(py, Path(args.peer), n, args.seconds, d)[0])
+        top = max(best_peer.values())
+        rows.append((n, best_ours, best_peer, top, mfu, mfu32))
         print(json.dumps({"num_envs": n, "zson_jax_train_sps": best_ours, "peer_sps": best_peer,
-                          "ratio": round(best_ours / best_peer, 2), "mfu_bf16": mfu}), flush=True)
+                          "ratio": round(best_ours / top, 2), "mfu_bf16": mfu, "mfu": mfu32}),
+              flush=True)
     f32 = [a for a, _ in rates]
     b16 = [b for _, b in rates]
-    table = [BEGIN, f"Measured {time.strftime('%Y-%m-%d')} by `python experiments/bench_peer.py` (PyTorch {version}, "
-             f"eager, bfloat16 autocast; zson_jax bfloat16 LSTM product; best of {args.rounds} alternating rounds; "
-             f"float32 product {min(f32):.0f}-{max(f32):.0f} GFLOP/s, bfloat16 {min(b16):.0f}-{max(b16):.0f} GFLOP/s "
-             f"in the same run):", "",
-             "| num_envs | zson_jax train_sps | PyTorch peer SPS | ratio | zson_jax mfu_bf16 |", "|---|---|---|---|---|"]
-    table += [f"| {n:,} | {a:,.0f} | {b:,.0f} | {a / b:.2f} | {m:.3f} |" for n, a, b, m in rows]
+    cpu = subprocess.run([sys.executable, "-c", "from zson_jax.timing import cpu_info; c = cpu_info(); "
+                          "print(c['model'], '(' + ', '.join(c['features']) + ')')"],
+                         capture_output=True, text=True).stdout.strip()
+    table = [BEGIN, f"Measured {time.strftime('%Y-%m-%d')} on {cpu} by `python experiments/bench_peer.py` (PyTorch "
+             f"{version}, eager; zson_jax bfloat16 LSTM product; best of {args.rounds} alternating rounds; float32 "
+             f"product {min(f32):.0f}-{max(f32):.0f} GFLOP/s, bfloat16 {min(b16):.0f}-{max(b16):.0f} GFLOP/s in the "
+             f"same run; the ratio is against the faster peer):", "",
+             "| num_envs | zson_jax train_sps | " + " | ".join(f"PyTorch peer SPS ({d})" for d in dtypes)
+             + " | ratio | zson_jax mfu_bf16 | zson_jax mfu |", "|---|---|" + "---|" * len(dtypes) + "---|---|---|"]
+    table += [f"| {n:,} | {a:,.0f} | " + " | ".join(f"{p[d]:,.0f}" for d in dtypes)
+              + f" | {a / t:.2f} | {m:.3f} | {m32:.3f} |"
+              for n, a, p, t, m, m32 in rows]
     table.append(END)
     doc = ROOT / "docs" / "performance.md"
     text = doc.read_text()
