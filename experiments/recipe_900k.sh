@@ -3,7 +3,8 @@
 # the validation and the test scenes): `experiments/recipe_900k.sh STUDY [CORE] [RUNS]`, one XLA thread pinned
 # to CORE (two studies side by side, one per core, go 1.4x faster than one after the other: docs/performance.md),
 # into RUNS/recipe_14_8_STUDY (default runs/). Resumable: run it again with the same arguments. A study takes
-# 5-6 hours here, more than a session: its checkpoints carry it over where the machine is kept.
+# 15-17 hours on the AMD EPYC of 2026-12-17 (about 900 episodes a minute per member, two studies side by side),
+# several sessions: its checkpoints carry it over where the machine is kept.
 #   r9:  lr 3e-4, constant
 #   r10: lr 1e-3, decayed linearly to 1e-4 over the first 300,000 episodes, then constant
 set -euo pipefail
