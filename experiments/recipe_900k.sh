@@ -1,22 +1,23 @@
 #!/usr/bin/env bash
 # Issue 12's studies at the paper's budget (900,000 episodes, three seeds vmapped, evaluations every 100,000 on
-# the validation and the test scenes): `experiments/recipe_900k.sh STUDY [CORE] [RUNS]`, one XLA thread pinned
-# to CORE (two studies side by side, one per core, go 1.4x faster than one after the other: docs/performance.md),
-# into RUNS/recipe_14_8_STUDY (default runs/). Resumable: run it again with the same arguments. A study takes
-# 15-17 hours on the AMD EPYC of 2026-12-17 (about 900 episodes a minute per member, two studies side by side),
-# several sessions: its checkpoints carry it over where the machine is kept.
+# the validation and the test scenes): `experiments/recipe_900k.sh STUDY [CORE] [RUNS] [SPLIT]`, one XLA thread
+# pinned to CORE (two studies side by side, one per core, go 1.4x faster than one after the other:
+# docs/performance.md), into RUNS/recipe_SPLIT_STUDY (default runs/, split 14_8). Resumable: run it again with
+# the same arguments. A study takes 15-17 hours on the AMD EPYC of 2026-12-17 (about 900 episodes a minute per
+# member, two studies side by side), several sessions: its checkpoints carry it over where the machine is kept.
 #   r9:  lr 3e-4, constant
 #   r10: lr 1e-3, decayed linearly to 1e-4 over the first 300,000 episodes, then constant
 set -euo pipefail
 cd "$(dirname "$0")/.."
-study=${1:?usage: experiments/recipe_900k.sh r9|r10 [core] [runs_dir]}
+study=${1:?usage: experiments/recipe_900k.sh r9|r10 [core] [runs_dir] [split]}
 core=${2:-0}
 runs=${3:-runs}
+split=${4:-14_8}
 case "$study" in
   r9) extra="lr=3e-4" ;;
   r10) extra="lr_final_scale=0.1 lr_decay_episodes=300000" ;;
   *) echo "error: unknown study $study (r9, r10)" >&2; exit 2 ;;
 esac
 export XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-exec taskset -c "$core" "${PY:-.venv/bin/python}" -m zson_jax.sweep out_dir="$runs/recipe_14_8_$study" split=14_8 \
-  preset=paper seed=0,1,2 $extra eval_scenes=val+test resume=true
+exec taskset -c "$core" "${PY:-.venv/bin/python}" -m zson_jax.sweep out_dir="$runs/recipe_${split}_$study" \
+  split="$split" preset=paper seed=0,1,2 $extra eval_scenes=val+test resume=true
