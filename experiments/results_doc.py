@@ -198,6 +198,7 @@ def curve_tables(res: Path) -> list[str]:
                   f"program{'s' if len(times) > 1 else ''} (its members vmapped), {alone:.0f} min without the "
                   f"{stopped} calls that a stop of the run for a benchmark fell into. L>=1 SR in percent.", "",
                   f"![{d.name}](img/{d.name}.png)", ""]
+        verdict = {m["name"]: [] for m, _, _ in members}  # per seed, the acceptance's conditions that fail
         for g, col in (("unseen", 0), ("seen", 4)):
             at = [ep for ep, _ in members[0][1]]
             ref = f"; the paper's SSNet: {paper[col]}" if paper else ""
@@ -210,7 +211,17 @@ def curve_tables(res: Path) -> list[str]:
                 best = max(srs)
                 lines.append(f"| {m['settings'].get('seed')} | " + " | ".join(f"{x:.1f}" for x in srs)
                              + f" | {best:.1f} | {srs[-1] / best:.2f} |")
+                if paper and srs[-1] < paper[col]:
+                    verdict[m["name"]].append(f"{g} {srs[-1]:.1f} < {paper[col]}")
+                if srs[-1] < 0.9 * best:
+                    verdict[m["name"]].append(f"{g} end / best {srs[-1] / best:.2f} < 0.9")
             lines.append("")
+        if paper:
+            held = [m for m, _, _ in members if not verdict[m["name"]]]
+            lines += [f"Issue 12's acceptance (at the end, each seed at least the paper's SR on both groups and at "
+                      f"least 90% of its best evaluation): {len(held)} of {len(members)} seeds hold"
+                      + "".join(f"; seed {m['settings'].get('seed')}: " + ", ".join(verdict[m["name"]])
+                                for m, _, _ in members if verdict[m["name"]]) + ".", ""]
         vals = [(m, d / m["dir"] / "eval_scenes=val.json") for m, _, _ in members]
         if all(f.exists() for _, f in vals):  # `evaluate scenes=val` of the end: comparable with the val studies
             lines += ["The end on the validation scenes (`python -m zson_jax.evaluate run_dir=<member> scenes=val`, "
