@@ -7,7 +7,7 @@ product) and the peer `torch_a2c_batched.py N 20 SECONDS DTYPE eager` (../shared
 update in plain PyTorch, bfloat16 autocast or float32) run one after the other, `rounds` times, best of each
 kept. The ratio is against the faster of the peer's precisions. `auto` runs the peer in bfloat16 and float32
 where the CPU has bfloat16 units (AMX or AVX-512 BF16), in float32 only elsewhere: without them PyTorch's
-bfloat16 autocast crawls (AMD Zen 3: 3 warm-up updates at 1,024 environments ran past 6 minutes), and a
+bfloat16 autocast crawls (AMD Zen 3: a 20-second run at 1,024 environments had not ended after 6 minutes), and a
 PyTorch user there would run float32.
 PyTorch is installed into a side environment (~/.cache/zson_jax/torch-peer-venv), never the project's.
 Writes the table, with the float32 and bfloat16 matrix-product rates the bench measured in the same run,
