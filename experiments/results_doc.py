@@ -222,6 +222,7 @@ def curve_tables(res: Path) -> list[str]:
                       f"least 90% of its best evaluation): {len(held)} of {len(members)} seeds hold"
                       + "".join(f"; seed {m['settings'].get('seed')}: " + ", ".join(verdict[m["name"]])
                                 for m, _, _ in members if verdict[m["name"]]) + ".", ""]
+        lines += chosen_on_val(d, members)
         vals = [(m, d / m["dir"] / "eval_scenes=val.json") for m, _, _ in members]
         if all(f.exists() for _, f in vals):  # `evaluate scenes=val` of the end: comparable with the val studies
             lines += ["The end on the validation scenes (`python -m zson_jax.evaluate run_dir=<member> scenes=val`, "
@@ -236,6 +237,28 @@ def curve_tables(res: Path) -> list[str]:
         if notes.exists():
             lines += [notes.read_text().strip(), ""]
     return lines
+
+
+def chosen_on_val(d: Path, members) -> list[str]:
+    """The release's protocol with the validation scenes in place of the test scenes: per seed, the evaluation
+    (every eval_every episodes, and the end) whose validation unseen SR is best, and its test SR. Only for
+    sweeps that evaluated on both (eval_scenes=val+test)."""
+    rows = []
+    for m, _, final in members:
+        f, end_val = d / m["dir"] / "metrics.jsonl", d / m["dir"] / "eval_scenes=val.json"
+        evals = [(r["episodes"], r["eval_val"]["unseen"]["SR"], r["eval"]) for r in map(json.loads,
+                 f.read_text().splitlines()) if "eval" in r and "eval_val" in r]
+        if not evals or not end_val.exists():
+            return []
+        ends = {g: {"SR": final[g]["L>=1"]["SR"]} for g in ("unseen", "seen")}
+        evals.append(("end", json.loads(end_val.read_text())["unseen"]["L>=1"]["SR"], ends))
+        at, val, test = max(evals, key=lambda e: e[1])  # the first of equals: the earliest
+        rows.append(f"| {m['settings'].get('seed')} | {at if at == 'end' else f'{at:,}'} | {val:.1f} | "
+                    f"{test['unseen']['SR']:.1f} | {test['seen']['SR']:.1f} |")
+    return ["Chosen on the validation scenes (the release reports the best of its checkpoints on the test "
+            "scenes' unseen targets, docs/training.md; here the evaluation with the best validation unseen SR), "
+            "L>=1 SR:", "", "| seed | chosen at (episodes) | val unseen | test unseen | test seen |",
+            "|---|---|---|---|---|", *rows, ""]
 
 
 def recipe_tables(res: Path) -> list[str]:
