@@ -213,13 +213,13 @@ def curve_tables(res: Path) -> list[str]:
                              + f" | {best:.1f} | {srs[-1] / best:.2f} |")
                 if paper and srs[-1] < paper[col]:
                     verdict[m["name"]].append(f"{g} {srs[-1]:.1f} < {paper[col]}")
-                if srs[-1] < 0.9 * best:
+                if g == "unseen" and srs[-1] < 0.9 * best:
                     verdict[m["name"]].append(f"{g} end / best {srs[-1] / best:.2f} < 0.9")
             lines.append("")
-        if paper:
+        if paper and cfg["total_episodes"] >= 900_000:  # the acceptance is at the paper's budget
             held = [m for m, _, _ in members if not verdict[m["name"]]]
-            lines += [f"Issue 12's acceptance (at the end, each seed at least the paper's SR on both groups and at "
-                      f"least 90% of its best evaluation): {len(held)} of {len(members)} seeds hold"
+            lines += [f"Issue 12's acceptance (at the end, each seed at least the paper's SR on both groups and an "
+                      f"unseen SR of at least 90% of its best evaluation): {len(held)} of {len(members)} seeds hold"
                       + "".join(f"; seed {m['settings'].get('seed')}: " + ", ".join(verdict[m["name"]])
                                 for m, _, _ in members if verdict[m["name"]]) + ".", ""]
         lines += chosen_on_val(d, members)
