@@ -62,11 +62,11 @@ def main():
     py = torch_python()
     version = subprocess.run([py, "-c", "import torch; print(torch.__version__)"], capture_output=True,
                              text=True).stdout.strip()
+    cpu = json.loads(subprocess.run([sys.executable, "-c", "import json; from zson_jax.timing import cpu_info; "
+                                     "print(json.dumps(cpu_info()))"], capture_output=True, text=True).stdout)
     dtypes = args.peer_dtypes.split(",")
     if args.peer_dtypes == "auto":
-        flags = subprocess.run([sys.executable, "-c", "from zson_jax.timing import cpu_flags; print(cpu_flags())"],
-                               capture_output=True, text=True).stdout.split()
-        dtypes = ["bf16", "f32"] if {"amx_bf16", "avx512_bf16"} & set(flags) else ["f32"]
+        dtypes = ["bf16", "f32"] if {"amx_bf16", "avx512_bf16"} & set(cpu["features"]) else ["f32"]
     rows, rates = [], []
     for n in map(int, args.sizes.split(",")):
         best_ours, mfu, mfu32 = 0.0, 0.0, 0.0
@@ -85,10 +85,8 @@ def main():
               flush=True)
     f32 = [a for a, _ in rates]
     b16 = [b for _, b in rates]
-    cpu = subprocess.run([sys.executable, "-c", "from zson_jax.timing import cpu_info; c = cpu_info(); "
-                          "print(c['model'], '(' + ', '.join(c['features']) + ')')"],
-                         capture_output=True, text=True).stdout.strip()
-    table = [BEGIN, f"Measured {time.strftime('%Y-%m-%d')} on {cpu} by `python experiments/bench_peer.py` (PyTorch "
+    table = [BEGIN, f"Measured {time.strftime('%Y-%m-%d')} on {cpu['model']} ({', '.join(cpu['features'])}) by "
+             f"`python experiments/bench_peer.py` (PyTorch "
              f"{version}, eager; zson_jax bfloat16 LSTM product; best of {args.rounds} alternating rounds; float32 "
              f"product {min(f32):.0f}-{max(f32):.0f} GFLOP/s, bfloat16 {min(b16):.0f}-{max(b16):.0f} GFLOP/s in the "
              f"same run; the ratio is against the faster peer):", "",

@@ -175,7 +175,7 @@ def curve_tables(res: Path) -> list[str]:
             f, final = d / m["dir"] / "metrics.jsonl", d / m["dir"] / "eval.json"
             if not (f.exists() and final.exists()):
                 continue
-            evals = [(r["episodes"], r["eval"]) for r in map(json.loads, f.read_text().splitlines()) if "eval" in r]
+            evals = [r for r in map(json.loads, f.read_text().splitlines()) if "eval" in r]  # whole rows
             if evals:
                 members.append((m, evals, json.loads(final.read_text())))
         if not members:
@@ -200,14 +200,14 @@ def curve_tables(res: Path) -> list[str]:
                   f"![{d.name}](img/{d.name}.png)", ""]
         verdict = {m["name"]: [] for m, _, _ in members}  # per seed, the acceptance's conditions that fail
         for g, col in (("unseen", 0), ("seen", 4)):
-            at = [ep for ep, _ in members[0][1]]
+            at = [r["episodes"] for r in members[0][1]]
             ref = f"; the paper's SSNet: {paper[col]}" if paper else ""
             lines += [f"{g.capitalize()} classes (episodes of seed {members[0][0]['settings'].get('seed')}; the "
                       f"others within a few hundred{ref}):", "",
                       "| seed | " + " | ".join(f"{ep:,}" for ep in at) + " | end | best | end / best |",
                       "|---|" + "---|" * (len(at) + 3)]
             for m, evals, final in members:
-                srs = [v[g]["SR"] for _, v in evals] + [final[g]["L>=1"]["SR"]]
+                srs = [r["eval"][g]["SR"] for r in evals] + [final[g]["L>=1"]["SR"]]
                 best = max(srs)
                 lines.append(f"| {m['settings'].get('seed')} | " + " | ".join(f"{x:.1f}" for x in srs)
                              + f" | {best:.1f} | {srs[-1] / best:.2f} |")
@@ -244,10 +244,9 @@ def chosen_on_val(d: Path, members) -> list[str]:
     (every eval_every episodes, and the end) whose validation unseen SR is best, and its test SR. Only for
     sweeps that evaluated on both (eval_scenes=val+test)."""
     rows = []
-    for m, _, final in members:
-        f, end_val = d / m["dir"] / "metrics.jsonl", d / m["dir"] / "eval_scenes=val.json"
-        evals = [(r["episodes"], r["eval_val"]["unseen"]["SR"], r["eval"]) for r in map(json.loads,
-                 f.read_text().splitlines()) if "eval" in r and "eval_val" in r]
+    for m, rows_with_eval, final in members:  # curve_tables' members: their metrics rows that hold an evaluation
+        end_val = d / m["dir"] / "eval_scenes=val.json"
+        evals = [(r["episodes"], r["eval_val"]["unseen"]["SR"], r["eval"]) for r in rows_with_eval if "eval_val" in r]
         if not evals or not end_val.exists():
             return []
         ends = {g: {"SR": final[g]["L>=1"]["SR"]} for g in ("unseen", "seen")}
