@@ -151,6 +151,24 @@ def test_a2c_loss_against_numpy():
     np.testing.assert_allclose(g, -(onehot - p) * adv[..., None] / (T * N), rtol=1e-4, atol=1e-7)
 
 
+def test_entropy_floor_raises_the_bonus_below_it_only():
+    """entropy_floor: under it the loss and its gradient are those of entropy_coef + entropy_floor_coef; over it
+    (and at the default 0) those of entropy_coef alone, to the bit."""
+    rng = np.random.default_rng(7)
+    T, N = 4, 3
+    args = [jnp.asarray(a) for a in (rng.normal(size=(T, N, 6)), rng.normal(size=(T, N)), rng.integers(0, 6, (T, N)),
+                                     rng.normal(size=(T, N)), rng.normal(size=(T, N)))]
+    loss = lambda lg, *hp: Lr.a2c_loss(lg, *args[1:], 0.5, *hp)  # noqa: E731
+    ent = float(loss(args[0], 0.01)[1][2])
+    grad = lambda *hp: jax.grad(lambda lg: loss(lg, *hp)[0])(args[0])  # noqa: E731
+    plain, raised = grad(0.01), grad(0.01 + 0.2)
+    chex.assert_trees_all_equal(grad(0.01, 0.0, 0.2), plain)
+    chex.assert_trees_all_equal(grad(0.01, ent - 0.1, 0.2), plain)
+    chex.assert_trees_all_close(grad(0.01, ent + 0.1, 0.2), raised, rtol=1e-6)
+    assert float(jnp.abs(raised - plain).max()) > 1e-4  # the two weights give different gradients
+    np.testing.assert_allclose(loss(args[0], 0.01, ent + 0.1, 0.2)[0], loss(args[0], 0.21)[0], rtol=1e-6)
+
+
 def test_attention_backward_matches_autodiff():
     """The hand-written backward of `attend` (weights recomputed) against autodiff of the plain formula."""
     def plain(q, k, v):

@@ -34,6 +34,8 @@ class TrainConfig:
     gamma: float = 0.99  # discount
     gae_tau: float = 1.0  # GAE lambda (1.0: the released code's n-step returns)
     entropy_coef: float = 0.01  # weight of the policy's entropy bonus
+    entropy_floor: float = 0.0  # nats: while the batch's policy entropy is below it, the bonus weighs more (0: off)
+    entropy_floor_coef: float = 0.1  # what the bonus's weight rises by below entropy_floor
     value_coef: float = 0.5  # weight of the value loss
     max_grad_norm: float = 100.0  # global gradient-norm clip
     updates_per_call: int = 20  # updates per compiled call (one progress-bar tick)
@@ -173,7 +175,7 @@ def validate(cfg):
         if getattr(cfg, "num_processes", 1) != jax.process_count():
             raise UserError(f"num_processes={cfg.num_processes}, but this process belongs to a group of "
                             f"{jax.process_count()} (pass coordinator=HOST:PORT num_processes=N process_id=I)")
-    for k in ("entropy_coef", "value_coef", "partial_reward_scale", "max_grad_norm", "eval_every", "peer_timeout"):
+    for k in ("entropy_coef", "entropy_floor", "entropy_floor_coef", "value_coef", "partial_reward_scale", "max_grad_norm", "eval_every", "peer_timeout"):
         if hasattr(cfg, k) and getattr(cfg, k) < 0:
             raise UserError(f"{k}={getattr(cfg, k)}: must not be negative")
     for k in ("eval_scenes", "scenes"):

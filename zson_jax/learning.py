@@ -5,7 +5,8 @@ metrics in the scan. A model with dropout (ZS-Baseline) drops in the differentia
 values V(s_T) are taken without it.
 
 Loss (SAVN / SSNet A3C, on batch means): policy -log pi(a) * A, value value_coef * 0.5 (R - V)^2,
-minus entropy_coef * entropy. A is GAE(gamma, tau); it bootstraps from V(s_T) where an episode was cut by
+minus entropy_coef * entropy (raised by entropy_floor_coef while the batch's entropy is under entropy_floor).
+A is GAE(gamma, tau); it bootstraps from V(s_T) where an episode was cut by
 the step limit (truncation) or by the end of the rollout, and from 0 where it ended with Done.
 """
 
@@ -69,13 +70,17 @@ class HParams:
     hide_target: jax.Array  # () share of training episodes whose target's own row is hidden (env.observe_state)
     lr_final_scale: jax.Array  # () the learning rate at lr_decay_episodes as a share of lr (1: constant)
     lr_decay_episodes: jax.Array  # () training episodes over which the learning rate falls linearly to that share
+    entropy_floor: jax.Array  # () nats: below this batch entropy the bonus's weight rises (0: off)
+    entropy_floor_coef: jax.Array  # () what the weight rises by there
 
     @classmethod
     def make(cls, lr=7e-4, entropy_coef=0.01, value_coef=0.5, gamma=0.99, gae_tau=1.0, partial_reward_scale=1.0,
-             partial_reward=True, hide_target=0.0, lr_final_scale=1.0, lr_decay_episodes=900_000):
+             partial_reward=True, hide_target=0.0, lr_final_scale=1.0, lr_decay_episodes=900_000, entropy_floor=0.0,
+             entropy_floor_coef=0.1):
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(f(lr), f(entropy_coef), f(value_coef), f(gamma), f(gae_tau), f(partial_reward_scale),
-                   jnp.asarray(partial_reward, bool), f(hide_target), f(lr_final_scale), f(lr_decay_episodes))
+                   jnp.asarray(partial_reward, bool), f(hide_target), f(lr_final_scale), f(lr_decay_episodes),
+                   f(entropy_floor), f(entropy_floor_coef))
 
     def lr_at(self, episodes: jax.Array) -> jax.Array:
         """The learning rate after `episodes` training episodes: lr, falling linearly to lr x lr_final_scale at
@@ -135,14 +140,19 @@ def gae(rewards, values, next_values, dones, gamma, tau):
     return adv, adv + values
 
 
-def a2c_loss(logits, values, actions, adv, returns, value_coef, entropy_coef):
-    """Batch-mean A2C loss over (T, N): -log pi(a) A + value_coef * 0.5 (R - V)^2 - entropy_coef * H."""
+def a2c_loss(logits, values, actions, adv, returns, value_coef, entropy_coef, entropy_floor=0.0,
+             entropy_floor_coef=0.0):
+    """Batch-mean A2C loss over (T, N): -log pi(a) A + value_coef * 0.5 (R - V)^2 - c * H, where c is
+    entropy_coef, plus entropy_floor_coef while H < entropy_floor (a hinge: the gradient of
+    c' * max(entropy_floor - H, 0) added to the bonus's)."""
     logp = jax.nn.log_softmax(logits)
     logp_a = jnp.take_along_axis(logp, actions[..., None], -1)[..., 0]
     entropy = -(jnp.exp(logp) * logp).sum(-1).mean()
     pg = -(logp_a * adv).mean()
     vl = 0.5 * ((returns - values) ** 2).mean()
-    return pg + value_coef * vl - entropy_coef * entropy, (pg, vl, entropy)
+    # At entropy_floor 0 the weight is entropy_coef to the bit (adds 0 x coef), so older runs reproduce.
+    coef = entropy_coef + entropy_floor_coef * (jax.lax.stop_gradient(entropy) < entropy_floor)
+    return pg + value_coef * vl - coef * entropy, (pg, vl, entropy)
 
 
 def make_train(static: StaticConfig):
@@ -249,7 +259,7 @@ def make_train(static: StaticConfig):
             next_values = jnp.where(tr["truncated"], v_term[None], jnp.where(tr["terminated"], 0.0, following))
             adv, returns = sg(gae(tr["reward"], sg(values), next_values, tr["done"], hp.gamma, hp.gae_tau))
             loss, (pg, vl, entropy) = a2c_loss(tr["logits"], values, tr["action"], adv, returns, hp.value_coef,
-                                               hp.entropy_coef)
+                                               hp.entropy_coef, hp.entropy_floor, hp.entropy_floor_coef)
             return loss, (r, acc, pg, vl, entropy, bufs)
 
         taps, bufs0 = None, None
