@@ -80,6 +80,8 @@ def assert_user_error(r, msg):
     (["weight_grad=once"], "weight_grad='once': must be one of hoisted, per_step"),
     (["hide_target=1.5"], "hide_target=1.5: a share of the training episodes, from 0 to 1"),
     (["hide_target=0.5", "model=mjolnir"], "hide_target is SSNet's (its rows input and partial reward); model=mjolnir"),
+    (["shuffle_rows=2"], "shuffle_rows=2.0: a share of the training episodes, from 0 to 1"),
+    (["shuffle_rows=1", "model=zs_baseline"], "shuffle_rows is SSNet's (its rows input and partial reward); model=zs_baseline"),
     (["rollout_steps=31"], "rollout_steps=31: must not exceed the training episode limit of 30 steps"),
     (["out_dir=/proc/zson"], "is not writable"),
 ])
@@ -402,7 +404,7 @@ def test_checkpoint_from_before_an_added_field_restores(tmp_path):
     ex = Experiment(parse_overrides(TrainConfig, TINY))
     runner = jax.jit(ex.init)(jax.random.PRNGKey(1), ex.hp, ex.env_params)
     old = serialization.to_state_dict(runner)
-    del old["env_state"]["hidden"], old["episodes"]
+    del old["env_state"]["hidden"], old["env_state"]["shuffle"], old["episodes"]
     ck = Checkpoints(tmp_path / "checkpoints")
     host = {"updates": np.asarray(3), "episodes": np.asarray(7), "env_steps": np.asarray(60)}
     ck.mngr.save(3, args=ck.ocp.args.StandardSave({"runner": old, "host": host}))
@@ -411,6 +413,7 @@ def test_checkpoint_from_before_an_added_field_restores(tmp_path):
     step, state, h = ck.restore(template, {"updates": 0, "episodes": 0, "env_steps": 0})
     assert step == 3 and h == {"updates": 3, "episodes": 7, "env_steps": 60}
     assert not np.asarray(state.env_state.hidden).any() and int(state.episodes) == 7
+    assert not np.asarray(state.env_state.shuffle).any()
     for a, b in zip(jax.tree.leaves(jax.device_get(state.replace(episodes=runner.episodes))),
                     jax.tree.leaves(jax.device_get(runner))):
         np.testing.assert_array_equal(a, b)

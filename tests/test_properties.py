@@ -132,3 +132,60 @@ def test_hide_target_share_leaves_the_draws_alone(world):
     assert not plain.hidden.any() and 0.27 < some.hidden.mean() < 0.33
     for f in ("pose", "scene", "slot", "target", "t", "max_steps", "cs_max", "L", "rewarded"):
         np.testing.assert_array_equal(getattr(plain, f), getattr(some, f))
+
+
+def test_row_permutations_are_permutations():
+    """Every code of `row_permutation` at 93 (3 x 31) and 101 (prime) rows is a permutation; b spreads each row
+    over every position; code 0 (no shuffle) is the identity."""
+    for n in (93, 101):
+        codes = jnp.arange(1 + len(E.row_units(n)) * n)
+        perms = np.asarray(jax.vmap(lambda c: E.row_permutation(n, c))(codes))
+        assert (np.sort(perms, 1) == np.arange(n)).all()
+        np.testing.assert_array_equal(perms[0], np.arange(n))
+        assert len(np.unique(perms[1:, 0])) == n  # row 0 shows every input row somewhere in the family
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2 ** 31 - 1), actions=st.lists(st.integers(0, 5), min_size=1, max_size=70))
+def test_shuffled_row_episodes(world, seed, actions):
+    """shuffle_rows=1: every episode sees the plain observation's rows in one permutation of its own, the same
+    at every step of the episode, drawn anew at each reset; the rewards, success and the state's other fields
+    are those of the unshuffled episode (the same reset words)."""
+    b, p, reset, step, observe, ref = world
+    q = p.replace(shuffle_rows=jnp.float32(1.0))
+    key = jax.random.PRNGKey(seed)
+    (s_p, _), (s_q, obs) = reset(p, key), reset(q, key)
+    code = int(s_q.shuffle)
+    for i, a in enumerate(actions):
+        assert int(s_q.shuffle) > 0 and int(s_p.shuffle) == 0
+        if int(s_q.t) == 0:  # a new episode: its own permutation, kept to its end
+            code = int(s_q.shuffle)
+        assert int(s_q.shuffle) == code
+        perm = np.asarray(E.row_permutation(obs.shape[0], s_q.shuffle))
+        plain = np.asarray(observe(p, s_q.pose, s_q.target))
+        np.testing.assert_array_equal(np.asarray(obs), plain[perm])
+        words = E.random_words(jax.random.fold_in(key, i), (E.RESET_WORDS,))
+        s_p, _, r_p, d_p, i_p = step(p, s_p, jnp.int32(a), words)
+        s_q, obs, r_q, d_q, i_q = step(q, s_q, jnp.int32(a), words)
+        assert (float(r_p), bool(d_p), bool(i_p["success"])) == (float(r_q), bool(d_q), bool(i_q["success"]))
+        for f in ("pose", "scene", "slot", "target", "t", "cs_max", "L"):
+            np.testing.assert_array_equal(np.asarray(getattr(s_p, f)), np.asarray(getattr(s_q, f)))
+
+
+def test_shuffle_rows_share_leaves_the_draws_alone(world):
+    """shuffle_rows=p shuffles about a share p of the episodes, from the reset words without new randomness,
+    independently of hide_target's draw; the permutations vary; shuffle_rows=0 leaves every field as it was."""
+    b, p, *_ = world
+    cfg = E.EnvConfig(num_rows=93, max_steps=MAX_STEPS)
+    draw = jax.jit(jax.vmap(lambda p, w: E.reset_from_words(cfg, p, w)[0], in_axes=(None, 0)))
+    words = E.reset_words(jax.random.PRNGKey(7), 4000)
+    plain = jax.device_get(draw(p, words))
+    some = jax.device_get(draw(p.replace(shuffle_rows=jnp.float32(0.3), hide_target=jnp.float32(0.5)), words))
+    assert not plain.shuffle.any() and 0.27 < (some.shuffle > 0).mean() < 0.33
+    both = ((some.shuffle > 0) & some.hidden).mean()
+    assert abs(both - 0.3 * 0.5) < 0.03  # the two draws independent
+    k, m = int((some.shuffle > 0).sum()), len(E.row_units(93)) * 93
+    expected = m * (1 - (1 - 1 / m) ** k)  # distinct codes among k uniform draws of m
+    assert abs(len(np.unique(some.shuffle[some.shuffle > 0])) - expected) < 0.05 * expected
+    for f in ("pose", "scene", "slot", "target", "t", "max_steps", "cs_max", "L", "rewarded"):
+        np.testing.assert_array_equal(getattr(plain, f), getattr(some, f))

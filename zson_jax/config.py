@@ -23,6 +23,7 @@ class TrainConfig:
     partial_reward: bool = True  # the semantic reward for seeing objects similar to the target (false: ablation)
     partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
     hide_target: float = 0.0  # share of training episodes whose target's own row is hidden (SSNet; beyond the paper)
+    shuffle_rows: float = 0.0  # share of training episodes whose detection rows are permuted (SSNet; beyond the paper)
     seed: int = 0  # fixes parameters, episodes and sampled actions
     # the recipe (docs/training.md, "Choosing the recipe"): 16 environments x 5 steps at lr 1e-3
     num_envs: int = 16  # environments stepped together (one synchronous A2C batch)
@@ -199,11 +200,13 @@ def validate(cfg):
         raise UserError(f"lr_final_scale={cfg.lr_final_scale}: a share of lr, from 0 to 1")
     if hasattr(cfg, "lr_decay_episodes") and not cfg.lr_decay_episodes > 0:
         raise UserError(f"lr_decay_episodes={cfg.lr_decay_episodes}: must be positive")
-    if getattr(cfg, "hide_target", 0.0) != 0.0:
-        if not 0.0 <= cfg.hide_target <= 1.0:
-            raise UserError(f"hide_target={cfg.hide_target}: a share of the training episodes, from 0 to 1")
+    for k in ("hide_target", "shuffle_rows"):
+        if getattr(cfg, k, 0.0) == 0.0:
+            continue
+        if not 0.0 <= getattr(cfg, k) <= 1.0:
+            raise UserError(f"{k}={getattr(cfg, k)}: a share of the training episodes, from 0 to 1")
         if getattr(cfg, "model", "ssnet") != "ssnet":
-            raise UserError(f"hide_target is SSNet's (its rows input and partial reward); model={cfg.model}")
+            raise UserError(f"{k} is SSNet's (its rows input and partial reward); model={cfg.model}")
     if hasattr(cfg, "weight_grad"):
         from zson_jax.learning import WEIGHT_GRADS
 

@@ -75,6 +75,7 @@ class EnvParams:
     partial_reward_scale: jax.Array  # () float, traced so that sweeps can vary it
     partial_reward: jax.Array  # () bool, traced: the ablation without the partial reward shares the program
     hide_target: jax.Array  # () float, traced: the share of training episodes whose target row is hidden
+    shuffle_rows: jax.Array  # () float, traced: the share of training episodes whose input rows are permuted
     extra: dict = struct.field(default_factory=dict)  # per-split tables of one model (ModelSpec.tables)
 
 
@@ -90,6 +91,7 @@ class EnvState:
     L: jax.Array  # shortest path from the start pose (poses, Done included)
     rewarded: jax.Array  # uint32 bitmask of the target's parent classes already rewarded (hierarchical reward)
     hidden: jax.Array  # bool: the target's own row is hidden in this episode (EnvParams.hide_target)
+    shuffle: jax.Array  # int32: 0, rows as they are; else 1 + the episode's row permutation (`row_permutation`)
 
 
 _PARAMS = Recent(4)  # the last few (bank, split, ...) arrays of this process
@@ -179,7 +181,7 @@ def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, pack
                                   .astype(np.int32)),
                      num_rooms=dev(np.int32((counts > 0).sum())),
                      partial_reward_scale=dev(np.float32(1.0)), partial_reward=dev(np.bool_(True)),
-                     hide_target=dev(np.float32(0.0)),
+                     hide_target=dev(np.float32(0.0)), shuffle_rows=dev(np.float32(0.0)),
                      extra=dev(tables(bank, split, glove_path, package)) if tables else {})
 
 
@@ -266,7 +268,25 @@ def observe_state(cfg: EnvConfig, params: EnvParams, state: EnvState):
         return obs
     own = (jnp.arange(obs.shape[0]) == params.target_row[state.target]) & state.hidden
     row = jnp.zeros(obs.shape[1], obs.dtype).at[-1].set(params.hidden_cs[state.target])
-    return jnp.where(own[:, None], row, obs)
+    obs = jnp.where(own[:, None], row, obs)
+    # a select, not a branch: an episode that is not shuffled sees its rows to the bit
+    return jnp.where(state.shuffle > 0, obs[row_permutation(obs.shape[0], state.shuffle)], obs)
+
+
+def row_units(n: int) -> np.ndarray:
+    """The multipliers a of the row permutations i -> (a i + b) mod n: the units modulo n (gcd(a, n) = 1)."""
+    return np.array([a for a in range(1, n) if np.gcd(a, n) == 1] or [1], np.int32)
+
+
+def row_permutation(n: int, shuffle):
+    """(n,) the input row that row i of a shuffled episode shows: (a i + b) mod n, with b and a unit a drawn per
+    episode (`shuffle` = 1 + a's index x n + b). An affine family rather than a uniform draw of n! orders: it
+    puts every class at every position with equal chance (b is uniform), which is what stops the weights from
+    reading a class off its position, and it costs no sort at the reset that runs at every step."""
+    units = row_units(n)
+    code = jnp.maximum(shuffle, 1) - 1
+    a, b = jnp.asarray(units)[code // n], code % n
+    return (a * jnp.arange(n, dtype=jnp.int32) + b) % n
 
 
 def target_visible(params: EnvParams, pose, target):
@@ -278,7 +298,7 @@ def start_state(params: EnvParams, scene, slot, pos, rot, max_steps):
     return EnvState(pose=pose, scene=scene, slot=slot, target=params.bank.target_id[scene, slot],
                     t=jnp.zeros((), jnp.int32), max_steps=jnp.asarray(max_steps, jnp.int32),
                     cs_max=jnp.zeros((), jnp.float32), L=params.bank.L[pose, slot], rewarded=jnp.zeros((), jnp.uint32),
-                    hidden=jnp.zeros((), bool))
+                    hidden=jnp.zeros((), bool), shuffle=jnp.zeros((), jnp.int32))
 
 
 def uniform_index(word, n):
@@ -338,7 +358,12 @@ def reset_from_words(cfg: EnvConfig, params: EnvParams, w):
     # hidden from a hash of two words the draws above use: no further randomness, so that hide_target=0
     # leaves every episode as it was
     hidden = (_mix32(w[1] ^ w[3]) >> 8).astype(jnp.float32) * (1.0 / (1 << 24)) < params.hide_target
-    state = start_state(params, scene, slot, pos, rot, cfg.max_steps).replace(hidden=hidden)
+    # the same for the row permutation (shuffle_rows), from two other hashes of the words
+    shuffled = (_mix32(w[0] ^ w[2]) >> 8).astype(jnp.float32) * (1.0 / (1 << 24)) < params.shuffle_rows
+    n = cfg.num_rows
+    perm = uniform_index(_mix32(w[2] ^ w[3] ^ jnp.uint32(0x9E3779B9)), len(row_units(n)) * n)
+    shuffle = jnp.where(shuffled, 1 + perm.astype(jnp.int32), 0)
+    state = start_state(params, scene, slot, pos, rot, cfg.max_steps).replace(hidden=hidden, shuffle=shuffle)
     return state, observe_state(cfg, params, state)
 
 

@@ -75,7 +75,7 @@ def sharded(cfg: TrainConfig) -> bool:
 def hparams(cfg: TrainConfig) -> Lr.HParams:
     return Lr.HParams.make(cfg.lr, cfg.entropy_coef, cfg.value_coef, cfg.gamma, cfg.gae_tau, cfg.partial_reward_scale,
                            cfg.partial_reward, cfg.hide_target, cfg.lr_final_scale, cfg.lr_decay_episodes,
-                           cfg.entropy_floor, cfg.entropy_floor_coef)
+                           cfg.entropy_floor, cfg.entropy_floor_coef, cfg.shuffle_rows)
 
 
 class Experiment:
@@ -195,8 +195,9 @@ class Checkpoints:
 
 # Fields added to the checkpointed state since runs were recorded (paths in its state dict), each restored from
 # the template where a checkpoint lacks it: env_state.hidden (hide_target), False in every run before it;
-# the runner's episode count (the learning-rate schedule's clock), then set from the host's count.
-ADDED_FIELDS = (("runner", "env_state", "hidden"), ("runner", "episodes"))
+# env_state.shuffle (shuffle_rows), 0 in every run before it; the runner's episode count (the learning-rate
+# schedule's clock), then set from the host's count.
+ADDED_FIELDS = (("runner", "env_state", "hidden"), ("runner", "env_state", "shuffle"), ("runner", "episodes"))
 
 
 def _shapes(tree) -> dict:
