@@ -81,7 +81,7 @@ def assert_user_error(r, msg):
     (["hide_target=1.5"], "hide_target=1.5: a share of the training episodes, from 0 to 1"),
     (["hide_target=0.5", "model=mjolnir"], "hide_target is SSNet's (its rows input and partial reward); model=mjolnir"),
     (["shuffle_rows=2"], "shuffle_rows=2.0: a share of the training episodes, from 0 to 1"),
-    (["shuffle_rows=1", "model=zs_baseline"], "shuffle_rows is SSNet's (its rows input and partial reward); model=zs_baseline"),
+    (["shuffle_rows=1", "model=zs_baseline"], "shuffle_rows is SSNet's (its rows input); model=zs_baseline"),
     (["rollout_steps=31"], "rollout_steps=31: must not exceed the training episode limit of 30 steps"),
     (["out_dir=/proc/zson"], "is not writable"),
 ])

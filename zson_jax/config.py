@@ -176,7 +176,8 @@ def validate(cfg):
         if getattr(cfg, "num_processes", 1) != jax.process_count():
             raise UserError(f"num_processes={cfg.num_processes}, but this process belongs to a group of "
                             f"{jax.process_count()} (pass coordinator=HOST:PORT num_processes=N process_id=I)")
-    for k in ("entropy_coef", "entropy_floor", "entropy_floor_coef", "value_coef", "partial_reward_scale", "max_grad_norm", "eval_every", "peer_timeout"):
+    for k in ("entropy_coef", "entropy_floor", "entropy_floor_coef", "value_coef", "partial_reward_scale",
+              "max_grad_norm", "eval_every", "peer_timeout"):
         if hasattr(cfg, k) and getattr(cfg, k) < 0:
             raise UserError(f"{k}={getattr(cfg, k)}: must not be negative")
     for k in ("eval_scenes", "scenes"):
@@ -200,13 +201,13 @@ def validate(cfg):
         raise UserError(f"lr_final_scale={cfg.lr_final_scale}: a share of lr, from 0 to 1")
     if hasattr(cfg, "lr_decay_episodes") and not cfg.lr_decay_episodes > 0:
         raise UserError(f"lr_decay_episodes={cfg.lr_decay_episodes}: must be positive")
-    for k in ("hide_target", "shuffle_rows"):
+    for k, what in (("hide_target", "its rows input and partial reward"), ("shuffle_rows", "its rows input")):
         if getattr(cfg, k, 0.0) == 0.0:
             continue
         if not 0.0 <= getattr(cfg, k) <= 1.0:
             raise UserError(f"{k}={getattr(cfg, k)}: a share of the training episodes, from 0 to 1")
         if getattr(cfg, "model", "ssnet") != "ssnet":
-            raise UserError(f"{k} is SSNet's (its rows input and partial reward); model={cfg.model}")
+            raise UserError(f"{k} is SSNet's ({what}); model={cfg.model}")
     if hasattr(cfg, "weight_grad"):
         from zson_jax.learning import WEIGHT_GRADS
 
