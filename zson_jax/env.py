@@ -269,8 +269,13 @@ def observe_state(cfg: EnvConfig, params: EnvParams, state: EnvState):
     own = (jnp.arange(obs.shape[0]) == params.target_row[state.target]) & state.hidden
     row = jnp.zeros(obs.shape[1], obs.dtype).at[-1].set(params.hidden_cs[state.target])
     obs = jnp.where(own[:, None], row, obs)
-    # a select, not a branch: an episode that is not shuffled sees its rows to the bit
-    return jnp.where(state.shuffle > 0, obs[row_permutation(obs.shape[0], state.shuffle)], obs)
+
+    def shuffled(obs):  # a select per episode: one that is not shuffled sees its rows to the bit
+        return jnp.where(state.shuffle > 0, obs[row_permutation(obs.shape[0], state.shuffle)], obs)
+
+    # a branch on the run's share, so that a run without shuffling pays no gather (the environment loop 1.4-1.8x
+    # slower with it); in a sweep, whose shares are batched, it becomes a select of both sides
+    return jax.lax.cond(params.shuffle_rows > 0, shuffled, lambda obs: obs, obs)
 
 
 def row_units(n: int) -> np.ndarray:
