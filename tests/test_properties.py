@@ -149,8 +149,9 @@ def test_row_permutations_are_permutations():
 @given(seed=st.integers(0, 2 ** 31 - 1), actions=st.lists(st.integers(0, 5), min_size=1, max_size=70))
 def test_shuffled_row_episodes(world, seed, actions):
     """shuffle_rows=1: every episode sees the plain observation's rows in one permutation of its own, the same
-    at every step of the episode, drawn anew at each reset; the rewards, success and the state's other fields
-    are those of the unshuffled episode (the same reset words)."""
+    at every step of the episode, drawn again at each reset (their spread over episodes: the share test below);
+    the rewards, success and the state's other fields are those of the unshuffled episode (the same reset
+    words)."""
     b, p, reset, step, observe, ref = world
     q = p.replace(shuffle_rows=jnp.float32(1.0))
     key = jax.random.PRNGKey(seed)
@@ -189,3 +190,15 @@ def test_shuffle_rows_share_leaves_the_draws_alone(world):
     assert abs(len(np.unique(some.shuffle[some.shuffle > 0])) - expected) < 0.05 * expected
     for f in ("pose", "scene", "slot", "target", "t", "max_steps", "cs_max", "L", "rewarded"):
         np.testing.assert_array_equal(getattr(plain, f), getattr(some, f))
+    # a sweep's members carry their own shares (hp.on: the branch on the share becomes a select): the same episodes
+    shares = jnp.asarray([[0.0, 0.0], [0.3, 0.5]], jnp.float32)
+    swept = jax.jit(jax.vmap(jax.vmap(lambda sh, w: E.reset_from_words(
+        cfg, p.replace(shuffle_rows=sh[0], hide_target=sh[1]), w), in_axes=(None, 0)), in_axes=(0, None)))
+    swept_state, swept_obs = jax.device_get(swept(shares, words[:64]))
+    alone = jax.jit(jax.vmap(lambda p, w: E.reset_from_words(cfg, p, w), in_axes=(None, 0)))
+    for m, (sh, hd) in enumerate(np.asarray(shares)):
+        state, obs = jax.device_get(alone(p.replace(shuffle_rows=jnp.float32(sh), hide_target=jnp.float32(hd)),
+                                          words[:64]))
+        np.testing.assert_array_equal(swept_obs[m], obs)
+        np.testing.assert_array_equal(swept_state.shuffle[m], state.shuffle)
+    assert (swept_state.shuffle[1] > 0).any()
