@@ -391,6 +391,28 @@ def test_observe_kernel_without_a_compiler_is_one_error_line(tmp_path):
     assert not (tmp_path / "r").exists()  # refused before anything was written
 
 
+def test_run_from_before_the_added_keys_resumes(tmp_path):
+    """A run whose config.json predates keys added since (hide_target, the learning-rate schedule, the entropy
+    floor, shuffle_rows: tests/data/ssnet_reference lacks them all) resumes under the same settings, as each
+    key's legacy value is what the run computed; one changed key is still refused."""
+    from zson_jax.config import LEGACY_DEFAULTS, TrainConfig, parse_overrides
+    from zson_jax.errors import UserError
+    from zson_jax.run import check_out_dir
+
+    saved = json.loads((REFERENCE / "ssnet_reference" / "config.json").read_text())
+    assert not {"hide_target", "lr_final_scale", "entropy_floor", "shuffle_rows"} & set(saved)
+    (tmp_path / "config.json").write_text(json.dumps({**saved, "out_dir": str(tmp_path)}))
+    args = [f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in saved.items()
+            if k not in ("out_dir", "resume", "preset")]
+    same = parse_overrides(TrainConfig, args + [f"out_dir={tmp_path}", "resume=true"]
+                           + [f"{k}={v}" for k, v in LEGACY_DEFAULTS.items() if k not in saved])
+    assert check_out_dir(same)["shuffle_rows"] == 0.0
+    with pytest.raises(UserError, match=r"shuffle_rows: 0.0 -> 1.0"):
+        check_out_dir(parse_overrides(TrainConfig, args + [f"out_dir={tmp_path}", "resume=true", "shuffle_rows=1"]
+                                      + [f"{k}={v}" for k, v in LEGACY_DEFAULTS.items()
+                                         if k not in saved and k != "shuffle_rows"]))
+
+
 def test_checkpoint_from_before_an_added_field_restores(tmp_path):
     """A checkpoint written before the environment state gained `hidden` and the runner its episode count
     (run.ADDED_FIELDS) restores, `hidden` from the template (no hidden episode), the count from the host's,

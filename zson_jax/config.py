@@ -68,7 +68,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 # Keys added after runs were recorded, with the value those runs used (their config.json lacks the key).
 LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "", "num_processes": 1,
-                   "attention": "xla", "weight_grad": "per_step", "attention_kernel_from": 64}
+                   "attention": "xla", "weight_grad": "per_step", "attention_kernel_from": 64,
+                   # added with their defaults equal to what runs computed before them, so that those resume
+                   "hide_target": 0.0, "lr_final_scale": 1.0, "lr_decay_episodes": 900_000, "entropy_floor": 0.0,
+                   "entropy_floor_coef": 0.1, "shuffle_rows": 0.0}
 
 
 def from_saved(saved: dict) -> dict:
