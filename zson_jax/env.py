@@ -350,6 +350,11 @@ def reset(cfg: EnvConfig, params: EnvParams, key):
     return reset_from_words(cfg, params, jax.random.bits(key, (RESET_WORDS,), jnp.uint32))
 
 
+def _drawn_with(word, share):
+    """True with probability `share` for a uniform uint32 word (its top 24 bits as a float in [0, 1))."""
+    return (word >> 8).astype(jnp.float32) * (1.0 / (1 << 24)) < share
+
+
 def reset_from_words(cfg: EnvConfig, params: EnvParams, w):
     """`reset` from RESET_WORDS random words: no key splits, as this runs for every environment at every step
     (auto-reset by select). Each choice is uniform (`uniform_index`)."""
@@ -362,9 +367,9 @@ def reset_from_words(cfg: EnvConfig, params: EnvParams, w):
     pos = uniform_index(w[3], params.bank.num_positions[scene])
     # hidden from a hash of two words the draws above use: no further randomness, so that hide_target=0
     # leaves every episode as it was
-    hidden = (_mix32(w[1] ^ w[3]) >> 8).astype(jnp.float32) * (1.0 / (1 << 24)) < params.hide_target
+    hidden = _drawn_with(_mix32(w[1] ^ w[3]), params.hide_target)
     # the same for the row permutation (shuffle_rows), from two other hashes of the words
-    shuffled = (_mix32(w[0] ^ w[2]) >> 8).astype(jnp.float32) * (1.0 / (1 << 24)) < params.shuffle_rows
+    shuffled = _drawn_with(_mix32(w[0] ^ w[2]), params.shuffle_rows)
     n = cfg.num_rows
     perm = uniform_index(_mix32(w[2] ^ w[3] ^ jnp.uint32(0x9E3779B9)), len(row_units(n)) * n)
     shuffle = jnp.where(shuffled, 1 + perm.astype(jnp.int32), 0)
