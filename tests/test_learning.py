@@ -11,7 +11,7 @@ from zson_jax import env as E
 from zson_jax import learning as Lr
 from zson_jax.models import ModelOptions
 from zson_jax.models.layers import lstm_carry
-from zson_jax.models.layers import attend, bf16_matmul
+from zson_jax.models.layers import attend, bf16_matmul, bf16_tap, lstm_gates, pack_bf16, unpack_bf16
 from zson_jax.models.ssnet import SSNet
 from zson_jax.vocab import parse_split
 
@@ -213,6 +213,52 @@ def test_bf16_training_update_close_to_float32(small):
     # Same episodes (actions are sampled from nearly equal logits with the same key), close loss.
     assert float(out["float32"]["episodes"]) == float(out["bfloat16"]["episodes"])
     assert float(out["bfloat16"]["loss"]) == pytest.approx(float(out["float32"]["loss"]), rel=0.05, abs=1e-3)
+
+
+def test_lstm_gates_are_autodiffs_bit_for_bit():
+    """The hand-written backward of the gate nonlinearities (fewer per-step residuals) repeats autodiff's
+    operations in its order: the same bits, eager and jitted, over a scan with a recurrent product."""
+    def plain(z, c):
+        i, f, g, o = jnp.split(z, 4, axis=-1)
+        c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+        return c, jax.nn.sigmoid(o) * jnp.tanh(c)
+
+    k = jax.random.split(jax.random.PRNGKey(0), 5)
+    z, c = 3 * jax.random.normal(k[0], (6, 32)), jax.random.normal(k[1], (6, 8))
+    ct = (jax.random.normal(k[2], (6, 8)), jax.random.normal(k[3], (6, 8)))
+    for fn in (lambda f, *a: f(*a), lambda f, *a: jax.jit(f)(*a)):
+        got = fn(lambda z, c: jax.vjp(lstm_gates, z, c)[1](ct), z, c)
+        want = fn(lambda z, c: jax.vjp(plain, z, c)[1](ct), z, c)
+        chex.assert_trees_all_equal(got, want)
+        chex.assert_trees_all_equal(fn(lstm_gates, z, c), fn(plain, z, c))
+
+    w = 0.1 * jax.random.normal(k[4], (8, 32))
+
+    def loss(gates, zs, c):
+        def step(carry, zt):
+            c, h = gates(zt + carry[1] @ w, carry[0])
+            return (c, h), h
+        (c, _), hs = jax.lax.scan(step, (c, jnp.zeros_like(c)), zs)
+        return (hs ** 2).sum() + c.sum()
+
+    zs = jax.random.normal(k[0], (5, 6, 32))
+    chex.assert_trees_all_equal(jax.jit(jax.grad(lambda *a: loss(lstm_gates, *a), (0, 1)))(zs, c),
+                                jax.jit(jax.grad(lambda *a: loss(plain, *a), (0, 1)))(zs, c))
+
+
+def test_packed_bf16_gate_cotangent():
+    """The bfloat16 LSTM's zero tap carries the gate cotangent as bfloat16 pairs in float32 words: unpacked it is
+    the cotangent rounded to bfloat16, bit for bit (so the hoisted weight gradient's bits do not change), and the
+    tap leaves the forward and z's own cotangent as they are."""
+    g = jax.random.normal(jax.random.PRNGKey(0), (3, 4, 10)) * jnp.array([1e-30, 1.0, 1e30, 0.0, -0.0] * 2)
+    packed = pack_bf16(g)
+    assert packed.shape == (3, 4, 5) and packed.dtype == jnp.float32
+    chex.assert_trees_all_equal(unpack_bf16(packed), g.astype(jnp.bfloat16))
+    z, tap = jax.random.normal(jax.random.PRNGKey(1), (4, 10)), jnp.zeros((4, 5))
+    chex.assert_trees_all_equal(bf16_tap(z, tap), z)
+    dz, dtap = jax.grad(lambda z, t: (bf16_tap(z, t) * g[0]).sum(), (0, 1))(z, tap)
+    chex.assert_trees_all_equal(dz, g[0])
+    chex.assert_trees_all_equal(unpack_bf16(dtap), g[0].astype(jnp.bfloat16))
 
 
 def test_hoisted_weight_gradient_equals_the_per_step_sum(bank):

@@ -22,7 +22,7 @@ from flax import struct
 from zson_jax import env as E
 from zson_jax import models
 from zson_jax.actions import NUM_ACTIONS
-from zson_jax.models.layers import from_bits
+from zson_jax.models.layers import from_bits, unpack_bf16
 
 METRIC_KEYS = ("episodes", "successes", "spl", "length", "steps", "reward", "loss", "policy_loss", "value_loss",
                "entropy", "grad_norm", "updates")
@@ -183,17 +183,22 @@ def make_train(static: StaticConfig):
         return carry, logits, value, prev_probs, st["intermediates"]
 
     def zero_taps(params, r: Runner, ctx):
-        """For every LSTMCell of the model (found by an abstract call), zero gate taps (T, N, 4 hidden) and the
-        zero buffer its product inputs are kept in over the rollout, (K, T, N) in the dtype the cell keeps."""
+        """For every LSTMCell of the model (found by an abstract call), zero gate taps (T, N, 4 hidden; in the
+        bfloat16 model 2 hidden float32 words, layers.bf16_tap) and the zero buffer its product inputs are kept in
+        over the rollout, (K, T, N) in the dtype the cell keeps."""
         def call(p):
             prepared = model.apply(p, ctx, method="prepare")
             return model.apply(p, r.carry, r.obs, r.prev_probs, ctx, prepared, mutable=["intermediates"])
 
         _, st = jax.eval_shape(call, params)
 
-        def like(inter, p):  # "xh" of a cell -> its tap "z", (T, N, kernel columns)
-            return {("z" if k == "xh" else k): (jnp.zeros((T, N, p["kernel"].shape[1]), jnp.float32) if k == "xh"
-                                                else like(v, p[k])) for k, v in inter.items()}
+        def tap(xh, kernel):  # (T, N, kernel columns), or half as many float32 words of packed bfloat16
+            cols = kernel.shape[1] // 2 if xh[0].dtype == jnp.uint16 else kernel.shape[1]
+            return jnp.zeros((T, N, cols), jnp.float32)
+
+        def like(inter, p):  # "xh" of a cell -> its tap "z"
+            return {("z" if k == "xh" else k): (tap(v, p["kernel"]) if k == "xh" else like(v, p[k]))
+                    for k, v in inter.items()}
 
         bufs = jax.tree.map(lambda x: jnp.zeros((x.shape[1], T, x.shape[0]), x.dtype), st["intermediates"])
         return like(st["intermediates"], params["params"]), bufs
@@ -301,7 +306,8 @@ def make_train(static: StaticConfig):
 def hoisted_weight_grads(grads, xh, dz):
     """Add each LSTMCell's kernel gradient, sum_t [x_t, h_t]^T dz_t, as one product over the T x N rows of the
     rollout: xh (K, T, N) as the cell kept it (bfloat16 bits in the bfloat16 model), dz the gate cotangent
-    (T, N, 4H), rounded to bfloat16 there as bf16_matmul's backward rounds it; sums in float32."""
+    (T, N, 4H), or in the bfloat16 model (T, N, 2H) as layers.pack_bf16 carries it, rounded to bfloat16 as
+    bf16_matmul's backward rounds it; sums in float32."""
     out = dict(grads)
     for k, sub in dz.items():
         if k != "z":
@@ -310,9 +316,11 @@ def hoisted_weight_grads(grads, xh, dz):
         (x,) = xh["xh"]
         # (K, TN) left operand as kept, no transpose for XLA to fold into the product: XLA:CPU runs a bfloat16
         # product contracted over the left operand's major axis in float32 (models.layers.bf16_matmul)
-        xt, g = x.reshape(x.shape[0], -1), sub.reshape(-1, sub.shape[-1])
+        xt = x.reshape(x.shape[0], -1)
         if x.dtype == jnp.uint16:
-            xt, g = from_bits(xt), g.astype(jnp.bfloat16)
+            xt, g = from_bits(xt), unpack_bf16(sub.reshape(-1, sub.shape[-1]))
+        else:
+            g = sub.reshape(-1, sub.shape[-1])
         out["kernel"] = grads["kernel"] + jax.lax.dot_general(xt, g, (((1,), (0,)), ((), ())),
                                                               preferred_element_type=jnp.float32)
     return out

@@ -54,6 +54,37 @@ def from_bits(x):
     return jax.lax.bitcast_convert_type(x, jnp.bfloat16)
 
 
+def pack_bf16(x):
+    """A float32 array (..., 2k) rounded to bfloat16 and carried as float32 (..., k), two bfloat16 per float32
+    word: a buffer that only stores and moves it, at half the bytes (unpack_bf16 restores the bfloat16)."""
+    b = as_bits(x.astype(jnp.bfloat16))
+    return jax.lax.bitcast_convert_type(b.reshape(b.shape[:-1] + (-1, 2)), jnp.float32)
+
+
+def unpack_bf16(x):
+    b = jax.lax.bitcast_convert_type(x, jnp.uint16)
+    return from_bits(b.reshape(b.shape[:-2] + (-1,)))
+
+
+@jax.custom_vjp
+def bf16_tap(z, tap):
+    """z, with a zero tap (..., k) whose gradient is z's cotangent (..., 2k) as bfloat16 packed by pack_bf16:
+    the bfloat16 LSTM's hoisted weight gradient rounds that cotangent to bfloat16 anyway, and the backward scan
+    then stacks half the bytes (a bfloat16 stack itself goes through float32 on XLA:CPU, see as_bits)."""
+    return z
+
+
+def _bf16_tap_fwd(z, tap):
+    return z, None
+
+
+def _bf16_tap_bwd(_, g):
+    return g, pack_bf16(g)
+
+
+bf16_tap.defvjp(_bf16_tap_fwd, _bf16_tap_bwd)
+
+
 def torch_uniform(fan_in):
     """PyTorch's default LSTMCell init, U(-1/sqrt(hidden), 1/sqrt(hidden)), as in the released model."""
     def init(key, shape, dtype=jnp.float32):
@@ -195,11 +226,46 @@ class LSTMCell(nn.Module):
             kernel = jax.lax.stop_gradient(kernel)
         z = (bf16_matmul(xh, kernel) if self.matmul_dtype == "bfloat16" else xh @ kernel) + bias
         if self.has_variable("perturbations", "z"):
-            z = z + self.get_variable("perturbations", "z")
-        i, f, g, o = jnp.split(z, 4, axis=-1)
-        c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
-        h = jax.nn.sigmoid(o) * jnp.tanh(c)
+            tap = self.get_variable("perturbations", "z")
+            z = z + tap if tap.shape == z.shape else bf16_tap(z, tap)
+        c, h = lstm_gates(z, c)
         return (c, h), h
+
+
+def _lstm_gates(z, c):
+    i, f, g, o = jnp.split(z, 4, axis=-1)
+    si, sf, tg, so = jax.nn.sigmoid(i), jax.nn.sigmoid(f), jnp.tanh(g), jax.nn.sigmoid(o)
+    c = sf * c + si * tg
+    tc = jnp.tanh(c)
+    return (c, so * tc), (si, sf, tg, so, tc)
+
+
+@jax.custom_vjp
+def lstm_gates(z, c):
+    """The LSTM's gate nonlinearities: pre-activations z (B, 4H) in the order i, f, g, o and the cell c (B, H) ->
+    the new (c, h). The backward is autodiff's, operation for operation (the same bits), keeping six (B, H)
+    arrays per step where autodiff's keeps twice as many: each is a per-step write in the rollout's scan."""
+    return _lstm_gates(z, c)[0]
+
+
+def _lstm_gates_fwd(z, c):
+    out, acts = _lstm_gates(z, c)
+    return out, (*acts, c)
+
+
+def _lstm_gates_bwd(res, ct):
+    si, sf, tg, so, tc, c = res
+    dc, dh = ct
+    dso, dtc = dh * tc, so * dh
+    a = dtc * (1 - tc)
+    dc = (dc + a) + a * tc  # autodiff's association: tanh's cotangent is (g + g tanh) (1 - tanh), transposed
+    b = (si * dc) * (1 - tg)
+    dz = jnp.concatenate([(dc * tg) * (si * (1 - si)), (dc * c) * (sf * (1 - sf)), b + b * tg,
+                          dso * (so * (1 - so))], -1)
+    return dz, sf * dc
+
+
+lstm_gates.defvjp(_lstm_gates_fwd, _lstm_gates_bwd)
 
 
 def matmul(x, w, matmul_dtype: str):
