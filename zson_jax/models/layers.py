@@ -20,7 +20,7 @@ def bf16_matmul(x, w):
     YNNPACK, 3.5x (the LSTM's 256 x 983 x 2048) to 5.6x (2048^3) its float32 product here; a bfloat16
     *result* (plain bf16 @ bf16) is no faster than float32.
     Autodiff of the mixed form would run the backward products in float32, hence the hand-written rule."""
-    return _bf16_forward(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16))
+    return _bf16_dot(x, w)
 
 
 def _bf16_dot(a, b, contract=((1,), (0,))):
@@ -28,24 +28,11 @@ def _bf16_dot(a, b, contract=((1,), (0,))):
                                preferred_element_type=jnp.float32)
 
 
-K_ALIGN = 32  # AMX tiles take bfloat16 pairs in 32-wide rows: a product contracted over K = 983 ran 1.5x slower
-
-
-def _bf16_forward(xb, wb):
-    """xb @ wb with the contracted size padded with zeros to a multiple of K_ALIGN (the weight's padding is
-    loop-invariant, hoisted out of the rollout's scan by XLA)."""
-    pad = -xb.shape[-1] % K_ALIGN
-    if pad:
-        xb = jnp.pad(xb, ((0, 0), (0, pad)))
-        wb = jnp.pad(wb, ((0, pad), (0, 0)))
-    return _bf16_dot(xb, wb)
-
-
 def _bf16_matmul_fwd(x, w):
     xb, wb = x.astype(jnp.bfloat16), w.astype(jnp.bfloat16)
     # x^T is kept in (k, m) layout for the weight gradient: XLA:CPU takes a bfloat16 product with a transposed
     # left operand back to float32 (measured), and the barrier keeps the transpose from being folded away.
-    return _bf16_forward(xb, wb), (jax.lax.optimization_barrier(xb.T), wb)
+    return _bf16_dot(xb, wb), (jax.lax.optimization_barrier(xb.T), wb)
 
 
 def _bf16_matmul_bwd(res, g):
