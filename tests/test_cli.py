@@ -127,6 +127,10 @@ def test_evaluate_bad_input(tmp_path):
     assert_user_error(call("zson_jax.evaluate"), "pass run_dir=DIR (a training run), or model=random split=SPLIT")
     assert_user_error(call("zson_jax.evaluate", "model=ssnet"), "model=ssnet is trained: pass run_dir=DIR")
     assert_user_error(call("zson_jax.evaluate", "model=rand"), "unknown model 'rand'")
+    assert_user_error(call("zson_jax.evaluate", "model=random", "actions=argmax"),
+                      "actions=argmax: expected one of sampled, greedy")
+    assert_user_error(call("zson_jax.evaluate", "model=random", "actions=greedy"),
+                      "actions=greedy applies to a trained policy")
     assert_user_error(call("zson_jax.evaluate", f"run_dir={tmp_path}"), "is not a run directory")
     (tmp_path / "config.json").write_text(json.dumps({"split": "18_4"}))
     assert_user_error(call("zson_jax.evaluate", f"run_dir={tmp_path}"), "no checkpoint")

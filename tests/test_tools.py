@@ -28,7 +28,8 @@ def test_plots_and_pictures_of_a_tiny_run(tmp_path):
         assert [{k: v for k, v in row.items() if k != "eval"} for row in rows] == ref, n
         assert sum("eval" in row for row in rows) == 2, n
     run = sweep / SWEEP_NAMES[0]
-    for check in (plot_runs_and_sweeps, plot_bad_input, visualize_writes_one_frame_per_step, visualize_bad_input):
+    for check in (plot_runs_and_sweeps, plot_bad_input, visualize_writes_one_frame_per_step, visualize_bad_input,
+                  greedy_evaluation):
         out = tmp_path / check.__name__
         out.mkdir()
         check((run, sweep), out)
@@ -333,3 +334,29 @@ def test_progress_lines_in_a_log(monkeypatch, capsys):
     lines = capsys.readouterr().err.splitlines()
     assert lines == ["progress: 4,600 / 10,000 episodes (46.0%), sps 4,200, 0:01:10 elapsed, about 0:10:30 left",
                      "progress: 5,200 / 10,000 episodes (52.0%), sps 4,200, 0:02:10 elapsed, about 0:08:00 left"]
+
+
+def greedy_evaluation(tiny_run, tmp_path):
+    """actions=greedy takes the policy's most probable action: the key plays no part (two seeds, the same
+    episodes: the same outcomes, where sampled actions differ), and the command writes a file of its own."""
+    run, _ = tiny_run
+    from zson_jax import evaluation as EV
+    from zson_jax.run import load_run
+
+    cfg, ex, _, _, runner = load_run(run)
+    episodes = ex.episodes()
+    out = {(a, s): EV.evaluate(runner.params, cfg.model, ex.static.model_options, ex.env_cfg, ex.env_params,
+                               episodes, seed=s, actions=a) for a in EV.ACTION_CHOICES for s in (0, 1)}
+    np.testing.assert_array_equal(out["greedy", 0][1], out["greedy", 1][1])
+    np.testing.assert_array_equal(out["greedy", 0][0], out["greedy", 1][0])
+    assert not np.array_equal(out["sampled", 0][1], out["sampled", 1][1])
+    own = (run / "eval.json").read_bytes()
+    r = call("zson_jax.evaluate", f"run_dir={run}", "actions=greedy")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "greedy)" in r.stdout
+    res = json.loads((run / "eval_actions=greedy.json").read_text())
+    assert res["actions"] == "greedy" and res["unseen"]["L>=1"]["episodes"] == (episodes["group"] == 0).sum()
+    success = np.asarray(out["greedy", 0][0], float)
+    assert res["unseen"]["L>=1"]["SR"] == round(100 * success[episodes["group"] == 0].mean(), 2)
+    assert (run / "eval.json").read_bytes() == own
+

@@ -1,4 +1,5 @@
-"""`python -m zson_jax.evaluate run_dir=DIR [scenes=test|val] [checkpoint=STEP] [episodes_per_room=N] [seed=S]`:
+"""`python -m zson_jax.evaluate run_dir=DIR [scenes=test|val] [checkpoint=STEP] [episodes_per_room=N] [seed=S]
+[actions=sampled|greedy]`:
 evaluate a trained run on the 40 test scenes (or the validation scenes, to choose hyperparameters);
 `python -m zson_jax.evaluate model=random split=SPLIT [out_dir=DIR]`: the same for a model without parameters,
 no run directory needed.
@@ -37,6 +38,7 @@ class EvalConfig:
     scenes: str = "test"  # test: the 40 test scenes; val: the validation scenes (vocab.VAL_SCENES)
     target: str = ""  # any AI2-THOR object type: zero-shot to it alone (one group named after it)
     keep_target_row: bool = False  # with target=: leave its detections in the input (an open-vocabulary detector)
+    actions: str = "sampled"  # sampled from the policy (as released and in training's evaluations) or greedy (argmax)
 
 
 def suffix(settings: dict, own: dict) -> str:
@@ -48,6 +50,9 @@ def suffix(settings: dict, own: dict) -> str:
 
 def evaluate_untrained(ecfg: EvalConfig) -> int:
     spec = models.get(ecfg.model)
+    if ecfg.actions != "sampled":
+        raise UserError(f"actions={ecfg.actions} applies to a trained policy; model={ecfg.model} has none "
+                        f"(its actions are drawn uniformly)")
     if spec.trainable:
         raise UserError(f"model={ecfg.model} is trained: pass run_dir=DIR of a run made with "
                         f"`python -m zson_jax.train model={ecfg.model} ...`")
@@ -83,14 +88,17 @@ def evaluate_target(ecfg: EvalConfig, cfg, ex, steps, step, runner, per_room: in
     params, found = AT.target_params(ex, name, ecfg.keep_target_row, read_package(ex.info["package"]),
                                     ecfg.scenes)
     episodes = AT.episodes(ex.bank, found, np.asarray(params.bank.L)[:, AT.SLOT], per_room, seed)
-    s, n = EV.evaluate(runner.params, cfg.model, ex.static.model_options, ex.env_cfg, params, episodes, seed)
+    s, n = EV.evaluate(runner.params, cfg.model, ex.static.model_options, ex.env_cfg, params, episodes, seed,
+                       actions=ecfg.actions)
     res = EV.metrics(episodes, s, n, ex.split, groups=(name,))
     res.update(model=cfg.model, target=name, keep_target_row=ecfg.keep_target_row, checkpoint=int(step),
-               scenes=ecfg.scenes, found_in=[ex.info["scenes"][i] for i in np.flatnonzero(found)])
+               scenes=ecfg.scenes, found_in=[ex.info["scenes"][i] for i in np.flatnonzero(found)],
+               actions=ecfg.actions)
     settings = {"scenes": ecfg.scenes, "target": name, "keep_target_row": ecfg.keep_target_row, "checkpoint": step,
-                "episodes_per_room": per_room, "seed": seed}
+                "episodes_per_room": per_room, "seed": seed, "actions": ecfg.actions}
     tag = suffix(settings, {"scenes": "test", "target": None, "keep_target_row": False, "checkpoint": max(steps),
-                            "episodes_per_room": cfg.eval_episodes_per_room, "seed": cfg.eval_seed})
+                            "episodes_per_room": cfg.eval_episodes_per_room, "seed": cfg.eval_seed,
+                            "actions": "sampled"})
     run_dir = Path(ecfg.run_dir)
     EV.save_episodes(run_dir / f"episodes{tag}.json", episodes)
     atomic_write(run_dir / f"eval{tag}.json", json.dumps(res, indent=1))
@@ -106,6 +114,8 @@ def evaluate_target(ecfg: EvalConfig, cfg, ex, steps, step, runner, per_room: in
 @cli
 def main(argv) -> int:
     ecfg = parse_overrides(EvalConfig, argv)
+    if ecfg.actions not in EV.ACTION_CHOICES:
+        raise UserError(f"actions={ecfg.actions}: expected one of {', '.join(EV.ACTION_CHOICES)}")
     if not ecfg.run_dir:
         if not ecfg.model:
             raise UserError("pass run_dir=DIR (a training run), or model=random split=SPLIT")
@@ -120,17 +130,19 @@ def main(argv) -> int:
         return evaluate_target(ecfg, cfg, ex, steps, step, runner, per_room, seed)
     if ecfg.keep_target_row:
         raise UserError("keep_target_row=true applies with target=CLASS")
-    settings = {"checkpoint": step, "episodes_per_room": per_room, "seed": seed}
-    own_settings = {"checkpoint": max(steps), "episodes_per_room": cfg.eval_episodes_per_room, "seed": cfg.eval_seed}
+    settings = {"checkpoint": step, "episodes_per_room": per_room, "seed": seed, "actions": ecfg.actions}
+    own_settings = {"checkpoint": max(steps), "episodes_per_room": cfg.eval_episodes_per_room, "seed": cfg.eval_seed,
+                    "actions": "sampled"}
     own = settings == own_settings
     tag = suffix({"scenes": ecfg.scenes, **settings}, {"scenes": "test", **own_settings})
     episodes = ex.episodes(per_room, seed, ecfg.scenes)
     EV.save_episodes(run_dir / f"episodes{tag}.json", episodes)
-    res = ex.evaluate(runner.params, episodes, seed=seed)
+    res = ex.evaluate(runner.params, episodes, seed=seed, actions=ecfg.actions)
     if not own:  # the run's own evaluation is written as training writes it, so it reproduces its bytes
         res["checkpoint"] = int(step)
     atomic_write(run_dir / f"eval{tag}.json", json.dumps(res, indent=1))
-    print(EV.table({f"{ex.spec.label} (checkpoint {step}, {ecfg.scenes} scenes)": res}, ex.split.name,
+    greedy = ", greedy" if ecfg.actions == "greedy" else ""
+    print(EV.table({f"{ex.spec.label} (checkpoint {step}, {ecfg.scenes} scenes{greedy})": res}, ex.split.name,
                    paper=("Random", ex.spec.label)))
     print(f"wrote {run_dir / f'eval{tag}.json'}", file=sys.stderr)
     return 0

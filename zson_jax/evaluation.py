@@ -93,12 +93,19 @@ def make_episodes(bank: SceneBank, split: Split, episodes_per_room: int = 250, s
     return ep
 
 
+ACTION_CHOICES = ("sampled", "greedy")  # the evaluator's actions: drawn from the policy (as released), or its argmax
+
+
 @lru_cache(maxsize=None)
-def make_evaluator(model: str, opts: models.ModelOptions, env_cfg: E.EnvConfig, trace: bool = False):
+def make_evaluator(model: str, opts: models.ModelOptions, env_cfg: E.EnvConfig, trace: bool = False,
+                   actions: str = "sampled"):
     """A jitted function (params, env_params, episodes, key) -> per-episode success and length, built (and
     compiled, per shape) once per model, options and environment config. `trace`: also each step's pose
     (before the action), action and reward, (T, n) each (the same episodes and actions: python -m
-    zson_jax.visualize draws them)."""
+    zson_jax.visualize draws them). `actions`: sampled from the policy, or greedy (its most probable action;
+    the key then plays no part)."""
+    if actions not in ACTION_CHOICES:
+        raise ValueError(f"actions={actions!r}: expected one of {', '.join(ACTION_CHOICES)}")
     spec = models.get(model)
     net = spec.build(opts)
     ecfg = model_env(env_cfg, spec)
@@ -117,7 +124,7 @@ def make_evaluator(model: str, opts: models.ModelOptions, env_cfg: E.EnvConfig, 
             key, k = jax.random.split(key)
             obs = observe(ecfg, env_params, state.pose, state.target)
             carry, logits, _ = net.apply(params, carry, obs, probs, ctx, prepared)
-            action = jax.random.categorical(k, logits)
+            action = jnp.argmax(logits, -1) if actions == "greedy" else jax.random.categorical(k, logits)
             new, reward, term, trunc, succ = jax.vmap(E.transition, in_axes=(None, None, 0, 0))(
                 ecfg, env_params, state, action)
             step = (state.pose, action, reward) if trace else None
@@ -181,11 +188,12 @@ def table(rows: dict, split_name: str, paper=("Random", "SSNet")) -> str:
     return "\n".join(lines)
 
 
-def evaluate(params, model: str, opts: models.ModelOptions, env_cfg, env_params, episodes, seed=0, trace=False):
+def evaluate(params, model: str, opts: models.ModelOptions, env_cfg, env_params, episodes, seed=0, trace=False,
+             actions="sampled"):
     """Per-episode success and length (numpy); with `trace`, also {"pose", "action", "reward"}: (T, n) each."""
     if not models.get(model).trainable:  # Random ignores the model options: one compiled evaluator serves all
         opts = models.ModelOptions(num_rows=opts.num_rows)
-    fn = make_evaluator(model, opts, env_cfg, trace)
+    fn = make_evaluator(model, opts, env_cfg, trace, actions)
     ep = jax.device_put(dict(episodes))  # no conversion program per new episode count, as jnp.asarray runs
     out = jax.device_get(fn(params, env_params, ep, jax.random.key(seed)))
     if trace:

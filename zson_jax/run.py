@@ -107,12 +107,15 @@ class Experiment:
         return EV.make_episodes(self.bank, self.split, per_room or self.cfg.eval_episodes_per_room,
                                 self.cfg.eval_seed if seed is None else seed, pool)
 
-    def evaluate(self, params, episodes, seed=0, model=None):
+    def evaluate(self, params, episodes, seed=0, model=None, actions="sampled"):
         """eval.json's dict for this config's model (or `model`, e.g. "random", whose params are {})."""
         model = model or self.cfg.model
-        s, n = EV.evaluate(params, model, self.static.model_options, self.env_cfg, self.env_params, episodes, seed)
+        s, n = EV.evaluate(params, model, self.static.model_options, self.env_cfg, self.env_params, episodes, seed,
+                           actions=actions)
         res = EV.metrics(episodes, s, n, self.split)
         res["model"] = model
+        if actions != "sampled":  # the released evaluation samples; a greedy one says so in its file
+            res["actions"] = actions
         return res
 
 
