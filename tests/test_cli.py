@@ -276,6 +276,11 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     ck = killed / "checkpoints"
     kill_after_checkpoint(p, ck, 40)
     assert not (killed / "eval.json").exists(), "the run finished before it could be killed"
+    # an unfinished run has no own evaluation yet: its latest checkpoint's names the checkpoint
+    r = call("zson_jax.evaluate", f"run_dir={killed}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    latest = max(int(c.name) for c in ck.iterdir() if c.name.isdigit())
+    assert (killed / f"eval_checkpoint={latest}.json").exists() and not (killed / "eval.json").exists()
     # as if the kill had also hit a checkpoint write: orbax's unfinished directory must be ignored
     half = ck / "9998.orbax-checkpoint-tmp-1"
     half.mkdir()

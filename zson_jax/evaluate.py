@@ -7,7 +7,9 @@ no run directory needed.
 A run's own evaluation (its latest checkpoint, its eval_episodes_per_room and eval_seed) writes eval.json and
 episodes.json on the test scenes, eval_scenes=val.json and episodes_scenes=val.json on val, as training does;
 any other setting writes files of its own, named after what differs (eval_checkpoint=400,seed=3.json and
-episodes_checkpoint=400,seed=3.json), so that no evaluation overwrites another's result.
+episodes_checkpoint=400,seed=3.json), so that no evaluation overwrites another's result. A run that has not
+reached its total_episodes (stopped, or still training) has no own evaluation yet: its latest checkpoint's
+evaluation names the checkpoint too.
 """
 
 from __future__ import annotations
@@ -46,6 +48,13 @@ def suffix(settings: dict, own: dict) -> str:
     text = lambda v: str(v).lower() if isinstance(v, bool) else str(v)  # noqa: E731  (as typed: true, not True)
     differ = [f"{k}={text(v)}" for k, v in settings.items() if v != own[k]]
     return "_" + ",".join(differ) if differ else ""
+
+
+def final_step(cfg: TrainConfig, steps, runner):
+    """The checkpoint whose evaluation is the run's own (eval.json): the latest once the run has finished, None
+    before (training's end will write that evaluation). `runner`: the restored one, the latest unless another
+    checkpoint was asked for, whose evaluation names it either way."""
+    return max(steps) if int(runner.episodes) >= cfg.total_episodes else None
 
 
 def evaluate_untrained(ecfg: EvalConfig) -> int:
@@ -96,7 +105,8 @@ def evaluate_target(ecfg: EvalConfig, cfg, ex, steps, step, runner, per_room: in
                actions=ecfg.actions)
     settings = {"scenes": ecfg.scenes, "target": name, "keep_target_row": ecfg.keep_target_row, "checkpoint": step,
                 "episodes_per_room": per_room, "seed": seed, "actions": ecfg.actions}
-    tag = suffix(settings, {"scenes": "test", "target": None, "keep_target_row": False, "checkpoint": max(steps),
+    tag = suffix(settings, {"scenes": "test", "target": None, "keep_target_row": False,
+                            "checkpoint": final_step(cfg, steps, runner),
                             "episodes_per_room": cfg.eval_episodes_per_room, "seed": cfg.eval_seed,
                             "actions": "sampled"})
     run_dir = Path(ecfg.run_dir)
@@ -131,8 +141,8 @@ def main(argv) -> int:
     if ecfg.keep_target_row:
         raise UserError("keep_target_row=true applies with target=CLASS")
     settings = {"checkpoint": step, "episodes_per_room": per_room, "seed": seed, "actions": ecfg.actions}
-    own_settings = {"checkpoint": max(steps), "episodes_per_room": cfg.eval_episodes_per_room, "seed": cfg.eval_seed,
-                    "actions": "sampled"}
+    own_settings = {"checkpoint": final_step(cfg, steps, runner), "episodes_per_room": cfg.eval_episodes_per_room,
+                    "seed": cfg.eval_seed, "actions": "sampled"}
     own = settings == own_settings
     tag = suffix({"scenes": ecfg.scenes, **settings}, {"scenes": "test", **own_settings})
     episodes = ex.episodes(per_room, seed, ecfg.scenes)
