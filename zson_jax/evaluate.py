@@ -50,11 +50,12 @@ def suffix(settings: dict, own: dict) -> str:
     return "_" + ",".join(differ) if differ else ""
 
 
-def final_step(cfg: TrainConfig, steps, runner):
-    """The checkpoint whose evaluation is the run's own (eval.json): the latest once the run has finished, None
-    before (training's end will write that evaluation). `runner`: the restored one, the latest unless another
-    checkpoint was asked for, whose evaluation names it either way."""
-    return max(steps) if int(runner.episodes) >= cfg.total_episodes else None
+def own_settings(cfg: TrainConfig, steps, runner) -> dict:
+    """The settings of the run's own evaluation (eval.json): the run's episode list and sampled actions at its
+    latest checkpoint once it has finished; no checkpoint before (training's end will write that evaluation).
+    `runner`: the restored one, the latest unless another checkpoint was asked for, which is named either way."""
+    return {"checkpoint": max(steps) if int(runner.episodes) >= cfg.total_episodes else None,
+            "episodes_per_room": cfg.eval_episodes_per_room, "seed": cfg.eval_seed, "actions": "sampled"}
 
 
 def evaluate_untrained(ecfg: EvalConfig) -> int:
@@ -106,9 +107,7 @@ def evaluate_target(ecfg: EvalConfig, cfg, ex, steps, step, runner, per_room: in
     settings = {"scenes": ecfg.scenes, "target": name, "keep_target_row": ecfg.keep_target_row, "checkpoint": step,
                 "episodes_per_room": per_room, "seed": seed, "actions": ecfg.actions}
     tag = suffix(settings, {"scenes": "test", "target": None, "keep_target_row": False,
-                            "checkpoint": final_step(cfg, steps, runner),
-                            "episodes_per_room": cfg.eval_episodes_per_room, "seed": cfg.eval_seed,
-                            "actions": "sampled"})
+                            **own_settings(cfg, steps, runner)})
     run_dir = Path(ecfg.run_dir)
     EV.save_episodes(run_dir / f"episodes{tag}.json", episodes)
     atomic_write(run_dir / f"eval{tag}.json", json.dumps(res, indent=1))
@@ -141,10 +140,9 @@ def main(argv) -> int:
     if ecfg.keep_target_row:
         raise UserError("keep_target_row=true applies with target=CLASS")
     settings = {"checkpoint": step, "episodes_per_room": per_room, "seed": seed, "actions": ecfg.actions}
-    own_settings = {"checkpoint": final_step(cfg, steps, runner), "episodes_per_room": cfg.eval_episodes_per_room,
-                    "seed": cfg.eval_seed, "actions": "sampled"}
-    own = settings == own_settings
-    tag = suffix({"scenes": ecfg.scenes, **settings}, {"scenes": "test", **own_settings})
+    own_run = own_settings(cfg, steps, runner)
+    own = settings == own_run
+    tag = suffix({"scenes": ecfg.scenes, **settings}, {"scenes": "test", **own_run})
     episodes = ex.episodes(per_room, seed, ecfg.scenes)
     EV.save_episodes(run_dir / f"episodes{tag}.json", episodes)
     res = ex.evaluate(runner.params, episodes, seed=seed, actions=ecfg.actions)

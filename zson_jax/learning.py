@@ -316,11 +316,9 @@ def hoisted_weight_grads(grads, xh, dz):
         (x,) = xh["xh"]
         # (K, TN) left operand as kept, no transpose for XLA to fold into the product: XLA:CPU runs a bfloat16
         # product contracted over the left operand's major axis in float32 (models.layers.bf16_matmul)
-        xt = x.reshape(x.shape[0], -1)
+        xt, g = x.reshape(x.shape[0], -1), sub.reshape(-1, sub.shape[-1])
         if x.dtype == jnp.uint16:
-            xt, g = from_bits(xt), unpack_bf16(sub.reshape(-1, sub.shape[-1]))
-        else:
-            g = sub.reshape(-1, sub.shape[-1])
+            xt, g = from_bits(xt), unpack_bf16(g)
         out["kernel"] = grads["kernel"] + jax.lax.dot_general(xt, g, (((1,), (0,)), ((), ())),
                                                               preferred_element_type=jnp.float32)
     return out

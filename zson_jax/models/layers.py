@@ -227,7 +227,7 @@ class LSTMCell(nn.Module):
         z = (bf16_matmul(xh, kernel) if self.matmul_dtype == "bfloat16" else xh @ kernel) + bias
         if self.has_variable("perturbations", "z"):
             tap = self.get_variable("perturbations", "z")
-            z = z + tap if tap.shape == z.shape else bf16_tap(z, tap)
+            z = bf16_tap(z, tap) if self.matmul_dtype == "bfloat16" else z + tap
         c, h = lstm_gates(z, c)
         return (c, h), h
 
