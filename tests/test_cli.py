@@ -17,9 +17,9 @@ import pytest
 from zson_jax.config import from_saved
 from zson_jax.timing import CPU_FEATURES, cpu_info
 
-# lr=7e-4: the default when the stored references were made
+# lr=7e-4 at a constant rate, no entropy floor: the defaults when the stored references were made
 TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=10",
-        "eval_episodes_per_room=2", "lr=7e-4"]
+        "eval_episodes_per_room=2", "lr=7e-4", "lr_final_scale=1", "entropy_floor=0"]
 # the paths the stored references were made with (what a run whose config.json lacks the keys takes)
 XLA_TINY = [*TINY, "attention=xla", "weight_grad=per_step"]
 
@@ -183,7 +183,7 @@ def test_ssnet_ablation_matches_reference(tmp_path):
     args = [f"{k}={str(saved[k]).lower() if isinstance(saved[k], bool) else saved[k]}"
             for k in ("split", "self_attention", "partial_reward", "matmul_dtype", "num_envs", "rollout_steps",
                       "updates_per_call", "checkpoint_every", "eval_episodes_per_room", "total_episodes", "lr",
-                      "weight_grad")]
+                      "weight_grad", "lr_final_scale", "entropy_floor")]
     r = call("zson_jax.train", *args, f"out_dir={d}")
     assert r.returncode == 0, r.stderr[-3000:]
     assert_matches_reference(d, "ssnet_reference_sa_off")

@@ -25,17 +25,18 @@ class TrainConfig:
     hide_target: float = 0.0  # share of training episodes whose target's own row is hidden (SSNet; beyond the paper)
     shuffle_rows: float = 0.0  # share of training episodes whose detection rows are permuted (SSNet; beyond the paper)
     seed: int = 0  # fixes parameters, episodes and sampled actions
-    # the recipe (docs/training.md, "Choosing the recipe"): 16 environments x 5 steps at lr 1e-3
+    # the recipe (docs/training.md, "Choosing the recipe"): 16 environments x 5 steps, lr 1e-3 falling to 1e-4
+    # over the first 300,000 episodes, an entropy floor of 0.5 nats (study r11, chosen on the validation scenes)
     num_envs: int = 16  # environments stepped together (one synchronous A2C batch)
     rollout_steps: int = 5  # steps per environment between updates
     total_episodes: int = 900_000  # the paper's budget
     lr: float = 1e-3  # Adam (amsgrad) learning rate
-    lr_final_scale: float = 1.0  # the learning rate at lr_decay_episodes as a share of lr, reached linearly (1: constant)
-    lr_decay_episodes: int = 900_000  # training episodes over which the learning rate falls to lr x lr_final_scale
+    lr_final_scale: float = 0.1  # the learning rate at lr_decay_episodes as a share of lr, reached linearly (1: constant)
+    lr_decay_episodes: int = 300_000  # training episodes over which the learning rate falls to lr x lr_final_scale
     gamma: float = 0.99  # discount
     gae_tau: float = 1.0  # GAE lambda (1.0: the released code's n-step returns)
     entropy_coef: float = 0.01  # weight of the policy's entropy bonus
-    entropy_floor: float = 0.0  # nats: while the batch's policy entropy is below it, the bonus weighs more (0: off)
+    entropy_floor: float = 0.5  # nats: while the batch's policy entropy is below it, the bonus weighs more (0: off)
     entropy_floor_coef: float = 0.1  # what the bonus's weight rises by below entropy_floor
     value_coef: float = 0.5  # weight of the value loss
     max_grad_norm: float = 100.0  # global gradient-norm clip
@@ -63,7 +64,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": {"num_envs": 16, "rollout_steps": 5, "total_episodes": 25_000, "lr": 1e-3,
               "eval_episodes_per_room": 100, "checkpoint_every": 500},
     # The recipe at the paper's budget, with an evaluation every 100,000 episodes (the paper's Fig. 4).
-    "paper": {"num_envs": 16, "rollout_steps": 5, "total_episodes": 900_000, "lr": 1e-3, "eval_every": 100_000},
+    "paper": {"num_envs": 16, "rollout_steps": 5, "total_episodes": 900_000, "lr": 1e-3, "lr_final_scale": 0.1,
+              "lr_decay_episodes": 300_000, "entropy_floor": 0.5, "eval_every": 100_000},
 }
 
 # Keys added after runs were recorded, with the value those runs used (their config.json lacks the key).
