@@ -7,10 +7,11 @@
 # member, two studies side by side), several sessions: its checkpoints carry it over where the machine is kept.
 #   r9:  lr 3e-4, constant
 #   r10: lr 1e-3, decayed linearly to 1e-4 over the first 300,000 episodes, then constant
-#   r11: r10 with an entropy floor of 0.5 nats, evaluations every 50,000 episodes
-#   r12: lr 1e-3 constant (the default) with an entropy floor of 0.5 nats, evaluations every 50,000 episodes
-#   r13: the default recipe with every training episode's detection rows permuted (shuffle_rows=1), evaluations
+#   r11: r10 with an entropy floor of 0.5 nats, evaluations every 50,000 episodes (the default since d0b1f00)
+#   r12: lr 1e-3 constant with an entropy floor of 0.5 nats, evaluations every 50,000 episodes
+#   r13: lr 1e-3 constant with every training episode's detection rows permuted (shuffle_rows=1), evaluations
 #        every 50,000 episodes
+# Each study spells out its schedule and floor, so that it keeps its settings (and resumes) whatever the defaults.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13 [core] [runs_dir] [split]}
@@ -18,11 +19,11 @@ core=${2:-0}
 runs=${3:-runs}
 split=${4:-14_8}
 case "$study" in
-  r9) extra="lr=3e-4" ;;
-  r10) extra="lr_final_scale=0.1 lr_decay_episodes=300000" ;;
+  r9) extra="lr=3e-4 lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0" ;;
+  r10) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0" ;;
   r11) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 eval_every=50000" ;;
-  r12) extra="entropy_floor=0.5 eval_every=50000" ;;
-  r13) extra="shuffle_rows=1 eval_every=50000" ;;
+  r12) extra="lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0.5 eval_every=50000" ;;
+  r13) extra="lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0 shuffle_rows=1 eval_every=50000" ;;
   *) echo "error: unknown study $study (r9, r10, r11, r12, r13)" >&2; exit 2 ;;
 esac
 export XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
