@@ -291,7 +291,8 @@ def check_out_dir(cfg: TrainConfig):
     diff = sorted(k for k in new if k not in RUN_INDEPENDENT and old.get(k) != new[k])
     if diff:
         changes = ", ".join(f"{k}: {old.get(k)!r} -> {new[k]!r}" for k in diff)
-        raise UserError(f"checkpoint in {out} is from a different config ({changes})")
+        raise UserError(f"checkpoint in {out} is from a different config ({changes}); give its values to "
+                        f"continue it, or choose another out_dir")
     # The run-independent keys as this resume sets them (a raised total_episodes says how long the run
     # now is), so that config.json keeps describing the run; resume itself stays as first recorded.
     new["resume"] = old.get("resume", False)
