@@ -359,4 +359,3 @@ def greedy_evaluation(tiny_run, tmp_path):
     success = np.asarray(out["greedy", 0][0], float)
     assert res["unseen"]["L>=1"]["SR"] == round(100 * success[episodes["group"] == 0].mean(), 2)
     assert (run / "eval.json").read_bytes() == own
-
