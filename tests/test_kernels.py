@@ -220,6 +220,36 @@ def test_attention_kernel_matches_xla_forward_and_backward(params, bank):
             chex.assert_trees_all_close(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
 
 
+def test_attention_kernel_weights_only_backward_matches_xla(params, bank):
+    """Where the input takes no gradient (SSNet's observations), the backward forms dw alone and runs the keys out
+    of view (inputs 0 but the last) as scalars per row: dw as XLA's to float32 rounding, on the real observations
+    and on inputs with every mix of such keys (none, some, all; a last block of 4 rows with d = 3)."""
+    from zson_jax.models.layers import attend_kernel
+
+    rng = np.random.default_rng(2)
+
+    def sparse(b, n, d, share):
+        x = rng.normal(size=(b, n, d)).astype(np.float32)
+        x[rng.random((b, n)) < share, :-1] = 0.0  # out of view: only the last (cosine) column is set
+        return jnp.asarray(x)
+
+    rand = lambda *shape: jnp.asarray(rng.normal(size=shape).astype(np.float32))  # noqa: E731
+    cases = [_attention_inputs(params, bank[0].next_pose.shape[0])] + [
+        (sparse(b, n, d, share), rand(3, d, d), rand(b, n, d))
+        for b, n, d, share in ((8, 93, 5, 0.0), (8, 93, 5, 0.9), (8, 93, 5, 1.0), (4, 20, 3, 0.7), (2, 7, 8, 0.5))]
+    for x, w, g in cases:
+        grads = [jax.jit(jax.grad(lambda w, f=f: jnp.sum(f(x, w) * g)))(w) for f in (_projected, attend_kernel)]
+        chex.assert_trees_all_close(grads[1], grads[0], rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(grads[0]))))
+        # the general backward (x takes a gradient too) gives the same dw to rounding
+        _, vjp = jax.vjp(attend_kernel, x, w)
+        chex.assert_trees_all_close(grads[1], vjp(g)[1], rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(grads[0]))))
+    x, w, g = cases[0]
+    hlo = jax.jit(jax.grad(lambda w: jnp.sum(attend_kernel(x, w) * g))).lower(w).as_text()
+    assert "zson_attend_backward_weights" in hlo
+    both = jax.jit(jax.grad(lambda x, w: jnp.sum(attend_kernel(x, w) * g), argnums=(0, 1))).lower(x, w).as_text()
+    assert "zson_attend_backward_weights" not in both and "zson_attend_backward" in both
+
+
 def test_attention_kernel_under_vmap_and_with_nan(params, bank):
     """A sweep's members (each its own weights) equal their runs alone bit for bit, in the output and in both
     gradients; unbatched weights serve every member; a NaN reaches its environment's output only."""

@@ -31,6 +31,7 @@ from zson_jax.timing import cpu_flags
 
 OBSERVE_TARGET = "zson_observe"
 ATTEND_FORWARD, ATTEND_BACKWARD = "zson_attend_forward", "zson_attend_backward"
+ATTEND_BACKWARD_WEIGHTS = "zson_attend_backward_weights"
 FLAGS = ["-O3", "-std=c++17", "-shared", "-fPIC", "-w"]  # no -march: the cache may be shared between hosts
 # the attention's reductions vectorized (omp simd, no OpenMP runtime), its products fused, for this host's vector
 # units (its library is keyed by the CPU's feature flags too, so another host builds its own)
@@ -103,6 +104,8 @@ def attend_unavailable_reason() -> str | None:
             lib = ctypes.CDLL(str(_build(Path(src), tuple(ATTEND_FLAGS))))
         jax.ffi.register_ffi_target(ATTEND_FORWARD, jax.ffi.pycapsule(lib.ZsonAttendForward), platform="cpu")
         jax.ffi.register_ffi_target(ATTEND_BACKWARD, jax.ffi.pycapsule(lib.ZsonAttendBackward), platform="cpu")
+        jax.ffi.register_ffi_target(ATTEND_BACKWARD_WEIGHTS, jax.ffi.pycapsule(lib.ZsonAttendBackwardWeights),
+                                    platform="cpu")
     except (OSError, RuntimeError, AttributeError) as e:
         return str(e)
     return None
@@ -131,5 +134,14 @@ def attend_backward(x, w, y, lse, dy):
     _ready(attend_unavailable_reason, "attention kernel")
     call = jax.ffi.ffi_call(ATTEND_BACKWARD, (jax.ShapeDtypeStruct(x.shape, jnp.float32),
                                               jax.ShapeDtypeStruct(w.shape, jnp.float32)),
+                            vmap_method="broadcast_all")
+    return call(x, w, y, lse, dy)
+
+
+def attend_backward_weights(x, w, y, lse, dy):
+    """dw alone, as attend_backward's, for an input that takes no gradient (SSNet's observations): the keys out of
+    view (inputs 0 but the last) then run as scalars per row, one product per pair instead of 20."""
+    _ready(attend_unavailable_reason, "attention kernel")
+    call = jax.ffi.ffi_call(ATTEND_BACKWARD_WEIGHTS, jax.ShapeDtypeStruct(w.shape, jnp.float32),
                             vmap_method="broadcast_all")
     return call(x, w, y, lse, dy)

@@ -8,6 +8,11 @@
 // (the same bits for any thread count and schedule). The forward also returns each row's log-sum-exp,
 // from which the backward recomputes the weights in one pass. Every loop runs 16 rows or 16 keys in the
 // vector lanes, so that no sum runs across lanes in the inner loops.
+// Most of SSNet's rows are classes out of view, whose inputs are 0 but for the last (the cosine to the target):
+// such a key's k and v are that cosine times the last rows of Wk and Wv, so its score for row i is
+// cos_j (q_i . wk) and its share of y_i and of the gradients reduces to scalars per row. The loops over these
+// keys (`inv`) take one product per pair where a general key (`vis`, any other input) takes 5 per product; the
+// backward takes that way when the input's gradient is not asked for (BackwardWeights: SSNet's input is data).
 // The sums run in another order than XLA's and exp is a polynomial (about 1 ulp): results agree with the
 // XLA path to float32 rounding, not bit for bit (tests/test_kernels.py states the tolerance).
 #include <algorithm>
@@ -60,16 +65,41 @@ struct Shape {
 
 // Per-thread scratch, every (d, np) array transposed (a column of d values per row, the padding zero): one
 // environment's input, its projections and their gradients, the input's gradient; a block's scores, dq's
-// partial sums, the rows' dy . y.
+// partial sums (the backward's without dx: dk's and dv's), the rows' dy . y.
+// The keys sorted out by Classify: `vis` the general ones, `inv` those out of view and `cs` their last input.
 struct Scratch {
-  std::vector<float> xt, qt, kt, vt, dqt, dkt, dvt, dxt, pad, s, dqv, dot;
+  std::vector<float> xt, qt, kt, vt, dqt, dkt, dvt, dxt, pad, s, dqv, dot, cs;
+  std::vector<int64_t> vis, inv;
+  int64_t nvis = 0, ninv = 0;
+  float cs_max = -INFINITY, cs_min = INFINITY;  // over `cs` (NaN skipped)
   explicit Scratch(const Shape& sh)
       : xt(sh.d * sh.np), qt(sh.d * sh.np), kt(sh.d * sh.np), vt(sh.d * sh.np), dqt(sh.d * sh.np),
         dkt(sh.d * sh.np), dvt(sh.d * sh.np), dxt(sh.d * sh.np), pad(sh.np, -INFINITY), s(sh.n * kLanes),
-        dqv(sh.n * sh.d * kLanes), dot(sh.n) {
+        dqv(2 * sh.n * sh.d * kLanes), dot(sh.n), cs(sh.n), vis(sh.n), inv(sh.n) {
     std::fill(pad.begin(), pad.begin() + sh.n, 0.0f);  // the padded keys score -inf: weight 0
   }
 };
+
+// Sorts one environment's keys: `inv` those whose first d - 1 inputs are exactly 0 (NaN is not), `vis` the rest.
+template <int D>
+void Classify(const float* x, Scratch& sc, const Shape& sh) {
+  sc.nvis = sc.ninv = 0;
+  sc.cs_max = -INFINITY;
+  sc.cs_min = INFINITY;
+  for (int64_t j = 0; j < sh.n; ++j) {
+    bool out = true;
+    for (int c = 0; c < D - 1; ++c) out = out && x[j * D + c] == 0.0f;
+    if (out) {
+      const float c = x[j * D + D - 1];
+      sc.cs_max = c > sc.cs_max ? c : sc.cs_max;
+      sc.cs_min = c < sc.cs_min ? c : sc.cs_min;
+      sc.cs[sc.ninv] = c;
+      sc.inv[sc.ninv++] = j;
+    } else {
+      sc.vis[sc.nvis++] = j;
+    }
+  }
+}
 
 // x (n, d) -> xt (d, np), the padding zero.
 inline void Transpose(const float* x, float* xt, const Shape& sh) {
@@ -98,13 +128,15 @@ void Project(const float* w, Scratch& sc, int64_t np) {
 }
 
 // One environment's y and log-sum-exp, kLanes query rows at a time in the lanes and the keys one by one (their
-// D values broadcast): first every key's score and the rows' max (the scores wait in w.s), then the exps and
-// their products with V.
+// D values broadcast, or an out-of-view key's cosine): first the general keys' scores (they wait in w.s) and
+// the rows' max, then the exps and their products with V.
 template <int D>
-void ForwardEnv(float* y, float* lse, Scratch& w, const Shape& sh) {
+void ForwardEnv(const float* wts, float* y, float* lse, Scratch& w, const Shape& sh) {
   constexpr int L = kLanes;
-  const int64_t n = sh.n, np = sh.np;
-  const float *qt = w.qt.data(), *kt = w.kt.data(), *vt = w.vt.data();
+  const int64_t n = sh.n, np = sh.np, nv = w.nvis, ni = w.ninv;
+  const float *qt = w.qt.data(), *kt = w.kt.data(), *vt = w.vt.data(), *cs = w.cs.data();
+  const float *wk = wts + D * D + (D - 1) * D, *wv = wts + 2 * D * D + (D - 1) * D;  // Wk's, Wv's last rows
+  const int64_t* vis = w.vis.data();
   float* S = w.s.data();
   for (int64_t i0 = 0; i0 < n; i0 += L) {
     const int64_t rows = std::min<int64_t>(L, n - i0);
@@ -112,13 +144,18 @@ void ForwardEnv(float* y, float* lse, Scratch& w, const Shape& sh) {
     for (int c = 0; c < D; ++c)
 #pragma omp simd
       for (int l = 0; l < L; ++l) qb[c][l] = qt[c * np + i0 + l];
-    float m[L];
+    float m[L], al[L];  // al: q . wk, an out-of-view key's score over its cosine
 #pragma omp simd
-    for (int l = 0; l < L; ++l) m[l] = -INFINITY;
-    for (int64_t j = 0; j < n; ++j) {
+    for (int l = 0; l < L; ++l) {
+      m[l] = -INFINITY;
+      float a = qb[0][l] * wk[0];
+      for (int c = 1; c < D; ++c) a += qb[c][l] * wk[c];
+      al[l] = a;
+    }
+    for (int64_t jj = 0; jj < nv; ++jj) {
       float kj[D];
-      for (int c = 0; c < D; ++c) kj[c] = kt[c * np + j];
-      float* sj = S + j * L;
+      for (int c = 0; c < D; ++c) kj[c] = kt[c * np + vis[jj]];
+      float* sj = S + jj * L;
 #pragma omp simd
       for (int l = 0; l < L; ++l) {
         float a = qb[0][l] * kj[0];
@@ -127,16 +164,23 @@ void ForwardEnv(float* y, float* lse, Scratch& w, const Shape& sh) {
         m[l] = a > m[l] ? a : m[l];  // a NaN score is skipped here and comes back through exp(NaN - m)
       }
     }
-    float acc[D][L], sum[L];
+    if (ni > 0)  // rounding is monotone: the largest of al cos_j is al times the largest or the smallest cosine
+#pragma omp simd
+      for (int l = 0; l < L; ++l) {
+        const float a = al[l] >= 0.0f ? al[l] * w.cs_max : al[l] * w.cs_min;
+        m[l] = a > m[l] ? a : m[l];
+      }
+    float acc[D][L], sum[L], ac[L];  // ac: the out-of-view keys' weights times their cosines
 #pragma omp simd
     for (int l = 0; l < L; ++l) {
       sum[l] = 0.0f;
+      ac[l] = 0.0f;
       for (int c = 0; c < D; ++c) acc[c][l] = 0.0f;
     }
-    for (int64_t j = 0; j < n; ++j) {
+    for (int64_t jj = 0; jj < nv; ++jj) {
       float vj[D];
-      for (int c = 0; c < D; ++c) vj[c] = vt[c * np + j];
-      const float* sj = S + j * L;
+      for (int c = 0; c < D; ++c) vj[c] = vt[c * np + vis[jj]];
+      const float* sj = S + jj * L;
 #pragma omp simd
       for (int l = 0; l < L; ++l) {
         const float e = ExpNonPositive(sj[l] - m[l]);
@@ -144,9 +188,18 @@ void ForwardEnv(float* y, float* lse, Scratch& w, const Shape& sh) {
         for (int c = 0; c < D; ++c) acc[c][l] += e * vj[c];
       }
     }
+    for (int64_t jj = 0; jj < ni; ++jj) {
+      const float cj = cs[jj];
+#pragma omp simd
+      for (int l = 0; l < L; ++l) {
+        const float e = ExpNonPositive(al[l] * cj - m[l]);
+        sum[l] += e;
+        ac[l] += e * cj;
+      }
+    }
     for (int l = 0; l < rows; ++l) {
       const float inv = 1.0f / sum[l];
-      for (int c = 0; c < D; ++c) y[(i0 + l) * D + c] = acc[c][l] * inv;
+      for (int c = 0; c < D; ++c) y[(i0 + l) * D + c] = (acc[c][l] + ac[l] * wv[c]) * inv;
       lse[i0 + l] = m[l] + std::log(sum[l]);
     }
   }
@@ -219,15 +272,133 @@ void BackwardEnv(const float* y, const float* lse, const float* dy, Scratch& w, 
     }
 }
 
+// BackwardEnv without the input's gradient, kLanes rows at a time in the lanes and the keys one by one (as in
+// ForwardEnv): dq (into w.dqt), the general keys' dk and dv (into w.dkt, w.dvt; the out-of-view keys' columns
+// 0), and into ak, av (D each) the out-of-view keys' share of the last rows of dWk and dWv, sum_j cos_j dk_j =
+// sum_i gam_i q_i and sum_j cos_j dv_j = sum_i del_i dy_i, where gam_i and del_i are row i's sums over those
+// keys of cos_j ds_ij and cos_j p_ij; their share of dq_i is gam_i wk. A general key's dk and dv wait as D
+// vectors of partial sums over the rows (w.dqv) until the last block, then are summed across lanes.
+template <int D>
+void BackwardWeightsEnv(const float* wts, const float* y, const float* lse, const float* dy, Scratch& w,
+                        const Shape& sh, float* ak, float* av) {
+  constexpr int L = kLanes;
+  const int64_t n = sh.n, np = sh.np, nv = w.nvis, ni = w.ninv;
+  const float *qt = w.qt.data(), *kt = w.kt.data(), *vt = w.vt.data(), *cs = w.cs.data();
+  const float *wk = wts + D * D + (D - 1) * D, *wv = wts + 2 * D * D + (D - 1) * D;
+  const int64_t* vis = w.vis.data();
+  float *dkv = w.dqv.data(), *dqt = w.dqt.data();
+  float* dvv = dkv + nv * D * L;  // dk's partial sums for the general keys, then dv's
+  std::fill(dkv, dkv + 2 * nv * D * L, 0.0f);
+  float akv[D][L], avv[D][L];
+  for (int c = 0; c < D; ++c)
+#pragma omp simd
+    for (int l = 0; l < L; ++l) akv[c][l] = avv[c][l] = 0.0f;
+  for (int64_t i0 = 0; i0 < n; i0 += L) {
+    const int64_t rows = std::min<int64_t>(L, n - i0);
+    float qb[D][L], gb[D][L], dqb[D][L], al[L], be[L], li[L], dt[L], ga[L], de[L];
+    for (int l = 0; l < L; ++l) {  // rows past n: q = dy = 0, so they add nothing
+      const bool in = l < rows;
+      float dot = 0.0f;
+      for (int c = 0; c < D; ++c) {
+        qb[c][l] = qt[c * np + i0 + l];
+        gb[c][l] = in ? dy[(i0 + l) * D + c] : 0.0f;
+        dot += in ? gb[c][l] * y[(i0 + l) * D + c] : 0.0f;  // sum_j p_ij dp_ij = dy_i . y_i
+      }
+      li[l] = in ? lse[i0 + l] : 0.0f;
+      dt[l] = dot;
+    }
+#pragma omp simd
+    for (int l = 0; l < L; ++l) {
+      float a = qb[0][l] * wk[0], b = gb[0][l] * wv[0];
+      for (int c = 1; c < D; ++c) {
+        a += qb[c][l] * wk[c];
+        b += gb[c][l] * wv[c];
+      }
+      al[l] = a;  // the score over the cosine, as in ForwardEnv
+      be[l] = b;  // dy_i . v_j over the cosine
+      ga[l] = 0.0f;
+      de[l] = 0.0f;
+      for (int c = 0; c < D; ++c) dqb[c][l] = 0.0f;
+    }
+    for (int64_t jj = 0; jj < nv; ++jj) {
+      float kj[D], vj[D];
+      for (int c = 0; c < D; ++c) {
+        kj[c] = kt[c * np + vis[jj]];
+        vj[c] = vt[c * np + vis[jj]];
+      }
+      float *dk = dkv + jj * D * L, *dv = dvv + jj * D * L;
+#pragma omp simd
+      for (int l = 0; l < L; ++l) {
+        float a = qb[0][l] * kj[0], dp = gb[0][l] * vj[0];
+        for (int c = 1; c < D; ++c) {
+          a += qb[c][l] * kj[c];
+          dp += gb[c][l] * vj[c];
+        }
+        const float p = ExpNonPositive(a - li[l]);
+        const float ds = p * (dp - dt[l]);
+        for (int c = 0; c < D; ++c) {
+          dqb[c][l] += ds * kj[c];
+          dk[c * L + l] += ds * qb[c][l];
+          dv[c * L + l] += p * gb[c][l];
+        }
+      }
+    }
+    for (int64_t jj = 0; jj < ni; ++jj) {
+      const float cj = cs[jj];
+#pragma omp simd
+      for (int l = 0; l < L; ++l) {
+        const float p = ExpNonPositive(al[l] * cj - li[l]);
+        const float ds = p * (be[l] * cj - dt[l]);
+        ga[l] += ds * cj;
+        de[l] += p * cj;
+      }
+    }
+    for (int c = 0; c < D; ++c)
+#pragma omp simd
+      for (int l = 0; l < L; ++l) {
+        akv[c][l] += ga[l] * qb[c][l];
+        avv[c][l] += de[l] * gb[c][l];
+        dqb[c][l] += ga[l] * wk[c];
+      }
+    for (int c = 0; c < D; ++c)  // the padding rows' dq: qt's padding is 0 where ProjectBack reads it
+#pragma omp simd
+      for (int l = 0; l < L; ++l) dqt[c * np + i0 + l] = l < rows ? dqb[c][l] : 0.0f;
+  }
+  std::fill(w.dkt.begin(), w.dkt.end(), 0.0f);
+  std::fill(w.dvt.begin(), w.dvt.end(), 0.0f);
+  for (int64_t jj = 0; jj < nv; ++jj)
+    for (int c = 0; c < D; ++c) {
+      float a = 0.0f, b = 0.0f;
+#pragma omp simd reduction(+ : a, b)
+      for (int l = 0; l < L; ++l) {
+        a += dkv[(jj * D + c) * L + l];
+        b += dvv[(jj * D + c) * L + l];
+      }
+      w.dkt[c * np + vis[jj]] = a;
+      w.dvt[c * np + vis[jj]] = b;
+    }
+  for (int c = 0; c < D; ++c) {
+    float a = 0.0f, b = 0.0f;
+#pragma omp simd reduction(+ : a, b)
+    for (int l = 0; l < L; ++l) {
+      a += akv[c][l];
+      b += avv[c][l];
+    }
+    ak[c] = a;
+    av[c] = b;
+  }
+}
+
 // The projections' backward: dx = dq Wq^T + dk Wk^T + dv Wv^T (the rows in the lanes, then written as (n, D)),
 // and this environment's share of each weight's gradient, x^T dq (and dk, dv), into dw (3, D, D).
+// Without dx (nullptr), only dw.
 template <int D>
 void ProjectBack(const float* w, Scratch& sc, float* dx, float* dw, const Shape& sh) {
   const int64_t n = sh.n, np = sh.np;
   const float* g[3] = {sc.dqt.data(), sc.dkt.data(), sc.dvt.data()};
   const float* xt = sc.xt.data();
   float* dxt = sc.dxt.data();
-  for (int c = 0; c < D; ++c) {
+  for (int c = 0; c < D && dx; ++c) {
     float* t = dxt + c * np;
 #pragma omp simd
     for (int64_t j = 0; j < np; ++j) {
@@ -237,7 +408,7 @@ void ProjectBack(const float* w, Scratch& sc, float* dx, float* dw, const Shape&
       t[j] = a;
     }
   }
-  for (int64_t j = 0; j < n; ++j)
+  for (int64_t j = 0; j < n && dx; ++j)
     for (int c = 0; c < D; ++c) dx[j * D + c] = dxt[c * np + j];
   for (int m = 0; m < 3; ++m)
     for (int c = 0; c < D; ++c)
@@ -331,15 +502,18 @@ ffi::Error Forward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ff
     ForEachEnv(pool, sh, [=](int64_t b, Scratch& sc) {
       Transpose(xp + b * m, sc.xt.data(), sh);
       Project<D()>(wp + (b / per) * dd3, sc, sh.np);
-      ForwardEnv<D()>(yp + b * m, lp + b * n, sc, sh);
+      Classify<D()>(xp + b * m, sc, sh);
+      ForwardEnv<D()>(wp + (b / per) * dd3, yp + b * m, lp + b * n, sc, sh);
     });
   });
   return ffi::Error::Success();
 }
 
-ffi::Error Backward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
-                    ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> lse, ffi::Buffer<ffi::F32> dy,
-                    ffi::ResultBuffer<ffi::F32> dx, ffi::ResultBuffer<ffi::F32> dw) {
+// dx (nullptr: not asked for, the out-of-view keys' fast loops) and dw; dw summed over each weight set's
+// environments in their order.
+ffi::Error BackwardImpl(ffi::ThreadPool& pool, ffi::Buffer<ffi::F32>& x, ffi::Buffer<ffi::F32>& w,
+                        ffi::Buffer<ffi::F32>& y, ffi::Buffer<ffi::F32>& lse, ffi::Buffer<ffi::F32>& dy, float* dxp,
+                        float* dwp) {
   Shape sh;
   if (auto e = ShapeOf(x, &sh); e.failure()) return e;
   int64_t per;
@@ -350,17 +524,28 @@ ffi::Error Backward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<f
   if (lse.element_count() != sh.B * sh.n) return ffi::Error::InvalidArgument("attend: lse must be (..., n)");
   const float *xp = x.typed_data(), *wp = w.typed_data(), *yp = y.typed_data(), *lp = lse.typed_data(),
               *gp = dy.typed_data();
-  float *dxp = dx->typed_data(), *dwp = dw->typed_data();
   std::vector<float> part(sh.B * dd3);  // each environment's share of dw, summed below in a fixed order
   float* pp = part.data();
   WithD(sh.d, [&](auto D) {
     ForEachEnv(pool, sh, [=](int64_t b, Scratch& sc) {
       const int64_t o = b * m;
       const float* wb = wp + (b / per) * dd3;
+      float* dwb = pp + b * dd3;
       Transpose(xp + o, sc.xt.data(), sh);
       Project<D()>(wb, sc, sh.np);
-      BackwardEnv<D()>(yp + o, lp + b * n, gp + o, sc, sh);
-      ProjectBack<D()>(wb, sc, dxp + o, pp + b * dd3, sh);
+      if (dxp) {
+        BackwardEnv<D()>(yp + o, lp + b * n, gp + o, sc, sh);
+        ProjectBack<D()>(wb, sc, dxp + o, dwb, sh);
+      } else {
+        float ak[D], av[D];
+        Classify<D()>(xp + o, sc, sh);
+        BackwardWeightsEnv<D()>(wb, yp + o, lp + b * n, gp + o, sc, sh, ak, av);
+        ProjectBack<D()>(wb, sc, nullptr, dwb, sh);
+        for (int c = 0; c < D(); ++c) {  // the out-of-view keys' share: the last input row of dWk and dWv
+          dwb[(D() + D() - 1) * D() + c] += ak[c];
+          dwb[(2 * D() + D() - 1) * D() + c] += av[c];
+        }
+      }
     });
   });
   for (int64_t set = 0; set < sh.B / per; ++set) {
@@ -370,6 +555,18 @@ ffi::Error Backward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<f
       for (int64_t j = 0; j < dd3; ++j) out[j] += pp[b * dd3 + j];
   }
   return ffi::Error::Success();
+}
+
+ffi::Error Backward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
+                    ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> lse, ffi::Buffer<ffi::F32> dy,
+                    ffi::ResultBuffer<ffi::F32> dx, ffi::ResultBuffer<ffi::F32> dw) {
+  return BackwardImpl(pool, x, w, y, lse, dy, dx->typed_data(), dw->typed_data());
+}
+
+ffi::Error BackwardWeights(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
+                           ffi::Buffer<ffi::F32> y, ffi::Buffer<ffi::F32> lse, ffi::Buffer<ffi::F32> dy,
+                           ffi::ResultBuffer<ffi::F32> dw) {
+  return BackwardImpl(pool, x, w, y, lse, dy, nullptr, dw->typed_data());
 }
 
 }  // namespace
@@ -391,4 +588,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(ZsonAttendBackward, Backward,
                                   .Arg<ffi::Buffer<ffi::F32>>()    // lse
                                   .Arg<ffi::Buffer<ffi::F32>>()    // dy
                                   .Ret<ffi::Buffer<ffi::F32>>()    // dx
+                                  .Ret<ffi::Buffer<ffi::F32>>());  // dw
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(ZsonAttendBackwardWeights, BackwardWeights,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // x
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // w
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // y
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // lse
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // dy
                                   .Ret<ffi::Buffer<ffi::F32>>());  // dw

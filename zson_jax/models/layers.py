@@ -191,17 +191,23 @@ def attend_kernel(x, w):
 def _attend_kernel_fwd(x, w):
     from zson_jax import kernels
 
-    y, lse = kernels.attend_forward(x, w)
-    return y, (x, w, y, lse)
+    y, lse = kernels.attend_forward(x.value, w.value)
+    # the residuals' structure tells the backward whether x takes a gradient (a () leaf-less node or None)
+    return y, ((x.value, w.value, y, lse), () if x.perturbed else None)
 
 
 def _attend_kernel_bwd(res, dy):
     from zson_jax import kernels
 
-    return kernels.attend_backward(*res, dy)
+    args, x_grad = res
+    if type(dy) is jax.custom_derivatives.SymbolicZero:
+        dy = jnp.zeros(dy.shape, dy.dtype)
+    if x_grad is None:  # the input is data (SSNet's observations): the kernel's faster weights-only backward
+        return None, kernels.attend_backward_weights(*args, dy)
+    return kernels.attend_backward(*args, dy)
 
 
-attend_kernel.defvjp(_attend_kernel_fwd, _attend_kernel_bwd)
+attend_kernel.defvjp(_attend_kernel_fwd, _attend_kernel_bwd, symbolic_zeros=True)
 
 
 class LSTMCell(nn.Module):
