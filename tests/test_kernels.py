@@ -228,15 +228,15 @@ def test_attention_kernel_weights_only_backward_matches_xla(params, bank):
 
     rng = np.random.default_rng(2)
 
-    def sparse(b, n, d, share):
+    def sparse(b, n, d, shares):  # each environment its share of keys out of view (only the last column set)
         x = rng.normal(size=(b, n, d)).astype(np.float32)
-        x[rng.random((b, n)) < share, :-1] = 0.0  # out of view: only the last (cosine) column is set
+        x[rng.random((b, n)) < np.resize(shares, b)[:, None], :-1] = 0.0
         return jnp.asarray(x)
 
     rand = lambda *shape: jnp.asarray(rng.normal(size=shape).astype(np.float32))  # noqa: E731
     cases = [_attention_inputs(params, bank[0].next_pose.shape[0])] + [
-        (sparse(b, n, d, share), rand(3, d, d), rand(b, n, d))
-        for b, n, d, share in ((8, 93, 5, 0.0), (8, 93, 5, 0.9), (8, 93, 5, 1.0), (4, 20, 3, 0.7), (2, 7, 8, 0.5))]
+        (sparse(b, n, d, shares), rand(3, d, d), rand(b, n, d))
+        for b, n, d, shares in ((12, 93, 5, [0.0, 0.9, 1.0]), (4, 20, 3, [0.7]), (2, 7, 8, [0.5]))]
     for x, w, g in cases:
         grads = [jax.jit(jax.grad(lambda w, f=f: jnp.sum(f(x, w) * g)))(w) for f in (_projected, attend_kernel)]
         chex.assert_trees_all_close(grads[1], grads[0], rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(grads[0]))))
