@@ -29,6 +29,11 @@ EARLIER_KERNEL = {
                      "65261c0")),
     **dict.fromkeys([f"make_train_quick_14_8_16x5_kernel_seed{s}" for s in range(3)],
                     ("the attention kernel of e3d04e0 (the projections outside it)", "2788b7d")),
+    **dict.fromkeys([f"make_train_quick_14_8_{v}_seed{s}" for v in ("16x5_fused", "r11") for s in range(3)]
+                    + [f"recipe_14_8_r{r}" for r in (9, 10, 11, 12, 13, 17)]
+                    + [f"recipe_18_4_r{r}" for r in (10, 11, 14, 15, 16, 17)],
+                    ("the attention kernel of 60a9e20 (before 639a27a ran the keys out of view as scalars)",
+                     "95874b9")),
 }
 
 
