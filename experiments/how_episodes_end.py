@@ -1,8 +1,10 @@
 """How a trained run's evaluation episodes end: `python experiments/how_episodes_end.py run_dir=DIR [scenes=val]
 [episodes_per_room=250] [checkpoint=-1]` prints, per class group, how often the episode ends with Done (and
 how often that Done succeeds) by the largest cosine similarity to the target among the objects in view when
-Done is taken, then per target class its SR and how often it takes Done. Writes nothing (the recipe study's
-question: does the policy fail on unseen targets by stopping in the wrong place, or by never stopping?)."""
+Done is taken, then per target class its SR, how often it takes Done, how often the episode passes a pose from
+which the target is in view (a success pose) and how often those episodes succeed, the mean steps taken in
+view of it there, and how often a random walk that never takes Done passes such a pose in the same episodes. Writes nothing (the recipe study's questions: does the policy fail on unseen targets by
+stopping in the wrong place, by never stopping, or by never coming where the target is?)."""
 
 from __future__ import annotations
 
@@ -36,6 +38,18 @@ BINS = (-1.0, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.01)
 DONE = ACTIONS.index("Done")
 
 
+def random_walk_passes(bank, pose, target, max_steps, seed) -> np.ndarray:
+    """Per episode: does a uniform random walk over the five moves and turns (never Done), from the episode's
+    start to its step limit, pass a pose that sees the target? What exploring without a policy reaches."""
+    next_pose, success = np.asarray(bank.next_pose), np.asarray(bank.success)
+    rng, passed = np.random.default_rng(seed), np.zeros(len(pose), bool)
+    for t in range(int(max_steps.max())):
+        alive = t < max_steps
+        passed |= alive & ((success[pose] >> target) & 1 == 1)
+        pose = np.where(alive, next_pose[pose, rng.integers(0, DONE, len(pose))], pose)  # Done is the last action
+    return passed
+
+
 def analyse(run_dir: Path, scenes="val", per_room=250, checkpoint=-1) -> str:
     cfg, ex, _, step, runner = load_run(run_dir, checkpoint)
     if cfg.model != "ssnet":
@@ -52,6 +66,11 @@ def analyse(run_dir: Path, scenes="val", per_room=250, checkpoint=-1) -> str:
         ecfg, ex.env_params, jnp.asarray(tr["pose"][last]), state.target))  # what the agent saw when it stopped
     cs = np.where(obs[..., 0] > 0, obs[..., 4], -1.0).max(1)
     target = np.asarray(state.target)
+    # the poses at which each step's action was taken, while the episode ran: which of them see its target
+    seeing = np.asarray(jax.vmap(E.target_visible, in_axes=(None, 0, None))(
+        ex.env_params, jnp.asarray(tr["pose"]), state.target)) & (np.arange(len(tr["pose"]))[:, None] < n)
+    passed, in_view = seeing.any(0), seeing.sum(0)
+    walk = random_walk_passes(ex.env_params.bank, np.asarray(state.pose), target, eps["max_steps"], cfg.eval_seed)
     out = [f"{run_dir} (checkpoint {step}), {scenes} scenes, {per_room} episodes per room type and group", "",
            "| group | largest cosine in view at Done | Done episodes | of all | success of these |", "|---|---|---|---|---|"]
     for g, group in enumerate(EV.GROUPS):
@@ -63,12 +82,17 @@ def analyse(run_dir: Path, scenes="val", per_room=250, checkpoint=-1) -> str:
                 out.append(f"| {group} | {where} | {k.sum()} | {100 * k.sum() / m.sum():.1f}% | "
                            f"{100 * s[k].mean():.1f}% |")
         out.append(f"| {group} | no Done (the step limit) | {(m & ~done).sum()} | {100 * (m & ~done).sum() / m.sum():.1f}% | - |")
-    out += ["", "| target | group | episodes | SR | ends with Done |", "|---|---|---|---|---|"]
+    out += ["", "| target | group | episodes | SR | ends with Done | passes a pose seeing it | SR of those | steps in "
+            "view of it there | a random walk passes one |", "|---|---|---|---|---|---|---|---|---|"]
     for g, group in enumerate(EV.GROUPS):
         m = eps["group"] == g
-        for t in np.unique(target[m]):
-            k = m & (target == t)
-            out.append(f"| {TARGETS[t]} | {group} | {k.sum()} | {100 * s[k].mean():.1f}% | {100 * done[k].mean():.1f}% |")
+        for t in [*np.unique(target[m]), None]:
+            k = m & (target == t) if t is not None else m
+            p = k & passed
+            seen_there = (f"{100 * s[p].mean():.1f}% | {in_view[p].mean():.1f}" if p.any() else "- | -")
+            out.append(f"| {TARGETS[t] if t is not None else 'all'} | {group} | {k.sum()} | {100 * s[k].mean():.1f}% | "
+                       f"{100 * done[k].mean():.1f}% | {100 * p.mean() / k.mean():.1f}% | {seen_there} | "
+                       f"{100 * walk[k].mean():.1f}% |")
     return "\n".join(out)
 
 
