@@ -579,23 +579,21 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(ZsonAttendForward, Forward,
                                   .Ret<ffi::Buffer<ffi::F32>>()    // y
                                   .Ret<ffi::Buffer<ffi::F32>>());  // lse (..., n): log-sum-exp of each row
 
+// The backwards' operands: x, w, y, lse and dy, as the forward took and returned them.
+inline auto BackwardOperands() {
+  return ffi::Ffi::Bind()
+      .Ctx<ffi::ThreadPool>()
+      .Arg<ffi::Buffer<ffi::F32>>()   // x
+      .Arg<ffi::Buffer<ffi::F32>>()   // w
+      .Arg<ffi::Buffer<ffi::F32>>()   // y
+      .Arg<ffi::Buffer<ffi::F32>>()   // lse
+      .Arg<ffi::Buffer<ffi::F32>>();  // dy
+}
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(ZsonAttendBackward, Backward,
-                              ffi::Ffi::Bind()
-                                  .Ctx<ffi::ThreadPool>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()    // x
-                                  .Arg<ffi::Buffer<ffi::F32>>()    // w
-                                  .Arg<ffi::Buffer<ffi::F32>>()    // y
-                                  .Arg<ffi::Buffer<ffi::F32>>()    // lse
-                                  .Arg<ffi::Buffer<ffi::F32>>()    // dy
+                              BackwardOperands()
                                   .Ret<ffi::Buffer<ffi::F32>>()    // dx
                                   .Ret<ffi::Buffer<ffi::F32>>());  // dw
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(ZsonAttendBackwardWeights, BackwardWeights,
-                              ffi::Ffi::Bind()
-                                  .Ctx<ffi::ThreadPool>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()    // x
-                                  .Arg<ffi::Buffer<ffi::F32>>()    // w
-                                  .Arg<ffi::Buffer<ffi::F32>>()    // y
-                                  .Arg<ffi::Buffer<ffi::F32>>()    // lse
-                                  .Arg<ffi::Buffer<ffi::F32>>()    // dy
-                                  .Ret<ffi::Buffer<ffi::F32>>());  // dw
+                              BackwardOperands().Ret<ffi::Buffer<ffi::F32>>());  // dw
