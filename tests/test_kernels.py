@@ -101,7 +101,8 @@ def test_step_is_the_same_with_either_path(params):
 def test_training_is_bit_identical_with_either_observation_path_and_follows_xla_with_the_attention_kernel(params):
     """Three updates of 16 environments from the same key, three programs: the observation kernel against XLA's
     observation (both with XLA's attention) bit for bit; then the attention kernel against XLA's attention (both
-    with the observation kernel), whose parameters differ by float32 rounding only."""
+    with the observation kernel), whose parameters differ by float32 rounding only, its backward the weights-only
+    one (the observations take no gradient)."""
     ep = params["14_8"]
     out = {}
     for observe, attention in (("xla", "xla"), ("kernel", "xla"), ("kernel", "kernel")):
@@ -109,7 +110,11 @@ def test_training_is_bit_identical_with_either_observation_path_and_follows_xla_
                                  updates_per_call=3, attention=attention)
         init, _, chunk, _, _ = Lr.make_train(static)
         hp = Lr.HParams.make(lr=1e-3)
-        runner, metrics = jax.jit(chunk)(jax.jit(init)(jax.random.PRNGKey(0), hp, ep), hp, ep)
+        runner0 = jax.jit(init)(jax.random.PRNGKey(0), hp, ep)
+        if attention == "kernel":  # the observations take no gradient: the weights-only backward
+            hlo = jax.jit(chunk).lower(runner0, hp, ep).as_text()
+            assert "zson_attend_backward_weights" in hlo and 'zson_attend_backward"' not in hlo
+        runner, metrics = jax.jit(chunk)(runner0, hp, ep)
         out[observe, attention] = (runner.params, runner.obs, metrics)
     for x, y in zip(jax.tree.leaves(out["xla", "xla"]), jax.tree.leaves(out["kernel", "xla"])):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
