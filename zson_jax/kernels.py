@@ -140,7 +140,7 @@ def attend_backward(x, w, y, lse, dy):
 
 def attend_backward_weights(x, w, y, lse, dy):
     """dw alone, as attend_backward's, for an input that takes no gradient (SSNet's observations): the keys out of
-    view (inputs 0 but the last) then run as scalars per row, one product per pair instead of 20."""
+    view (inputs 0 but the last) then run as scalars per row, four products per pair where a general key takes 25."""
     _ready(attend_unavailable_reason, "attention kernel")
     call = jax.ffi.ffi_call(ATTEND_BACKWARD_WEIGHTS, jax.ShapeDtypeStruct(w.shape, jnp.float32),
                             vmap_method="broadcast_all")

@@ -199,9 +199,7 @@ def _attend_kernel_fwd(x, w):
 def _attend_kernel_bwd(res, dy):
     from zson_jax import kernels
 
-    args, x_grad = res
-    if type(dy) is jax.custom_derivatives.SymbolicZero:
-        dy = jnp.zeros(dy.shape, dy.dtype)
+    args, x_grad = res  # dy is never a symbolic zero here: y is the only output, so JAX calls this only if y is used
     if x_grad is None:  # the input is data (SSNet's observations): the kernel's faster weights-only backward
         return None, kernels.attend_backward_weights(*args, dy)
     return kernels.attend_backward(*args, dy)
