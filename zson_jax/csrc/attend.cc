@@ -1,4 +1,4 @@
-// SSNet's self-attention on the CPU, forward and backward, as two XLA FFI kernels (built and loaded by
+// SSNet's self-attention on the CPU as XLA FFI kernels, a forward and two backwards (built and loaded by
 // zson_jax/kernels.py; models/layers.py holds the XLA formulation they replace and the custom VJP).
 //
 // y = softmax(q k^T) v with q = x Wq, k = x Wk, v = x Wv over (B, n, d) float32 inputs and (d, d) weights,
