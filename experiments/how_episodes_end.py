@@ -3,8 +3,9 @@
 how often that Done succeeds) by the largest cosine similarity to the target among the objects in view when
 Done is taken, then per target class its SR, how often it takes Done, how often the episode passes a pose from
 which the target is in view (a success pose) and how often those episodes succeed, the mean steps taken in
-view of it there, and how often a random walk that never takes Done passes such a pose in the same episodes. Writes nothing (the recipe study's questions: does the policy fail on unseen targets by
-stopping in the wrong place, by never stopping, or by never coming where the target is?)."""
+view of it there, and how often a random walk that never takes Done passes such a pose in the same episodes.
+Writes nothing (the recipe study's questions: does the policy fail on unseen targets by stopping in the wrong
+place, by never stopping, or by never coming where the target is?)."""
 
 from __future__ import annotations
 

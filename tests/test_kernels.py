@@ -252,7 +252,7 @@ def test_attention_kernel_weights_only_backward_matches_xla(params, bank):
     hlo = jax.jit(jax.grad(lambda w: jnp.sum(attend_kernel(x, w) * g))).lower(w).as_text()
     assert "zson_attend_backward_weights" in hlo
     both = jax.jit(jax.grad(lambda x, w: jnp.sum(attend_kernel(x, w) * g), argnums=(0, 1))).lower(x, w).as_text()
-    assert "zson_attend_backward_weights" not in both and "zson_attend_backward" in both
+    assert "zson_attend_backward_weights" not in both and 'zson_attend_backward"' in both
 
 
 def test_attention_kernel_under_vmap_and_with_nan(params, bank):
