@@ -113,7 +113,7 @@ def test_training_is_bit_identical_with_either_observation_path_and_follows_xla_
         runner0 = jax.jit(init)(jax.random.PRNGKey(0), hp, ep)
         if attention == "kernel":  # the observations take no gradient: the weights-only backward
             hlo = jax.jit(chunk).lower(runner0, hp, ep).as_text()
-            assert "zson_attend_backward_weights" in hlo and 'zson_attend_backward"' not in hlo
+            assert "zson_attend_backward_weights" in hlo and "zson_attend_backward(" not in hlo
         runner, metrics = jax.jit(chunk)(runner0, hp, ep)
         out[observe, attention] = (runner.params, runner.obs, metrics)
     for x, y in zip(jax.tree.leaves(out["xla", "xla"]), jax.tree.leaves(out["kernel", "xla"])):
@@ -252,7 +252,7 @@ def test_attention_kernel_weights_only_backward_matches_xla(params, bank):
     hlo = jax.jit(jax.grad(lambda w: jnp.sum(attend_kernel(x, w) * g))).lower(w).as_text()
     assert "zson_attend_backward_weights" in hlo
     both = jax.jit(jax.grad(lambda x, w: jnp.sum(attend_kernel(x, w) * g), argnums=(0, 1))).lower(x, w).as_text()
-    assert "zson_attend_backward_weights" not in both and 'zson_attend_backward"' in both
+    assert "zson_attend_backward_weights" not in both and "zson_attend_backward(" in both
 
 
 def test_attention_kernel_under_vmap_and_with_nan(params, bank):
