@@ -11,7 +11,7 @@
 // Most of SSNet's rows are classes out of view, whose inputs are 0 but for the last (the cosine to the target):
 // such a key's k and v are that cosine times the last rows of Wk and Wv, so its score for row i is
 // cos_j (q_i . wk) and its share of y_i and of the gradients reduces to scalars per row. The loops over these
-// keys (`inv`) take one product per pair where a general key (`vis`, any other input) takes 5 per product; the
+// keys (`cs`) take one product per pair where a general key (`vis`, any other input) takes 5 per product; the
 // backward takes that way when the input's gradient is not asked for (BackwardWeights: SSNet's input is data).
 // The sums run in another order than XLA's and exp is a polynomial (about 1 ulp): results agree with the
 // XLA path to float32 rounding, not bit for bit (tests/test_kernels.py states the tolerance).
@@ -66,21 +66,22 @@ struct Shape {
 // Per-thread scratch, every (d, np) array transposed (a column of d values per row, the padding zero): one
 // environment's input, its projections and their gradients, the input's gradient; a block's scores, dq's
 // partial sums (the backward's without dx: dk's and dv's), the rows' dy . y.
-// The keys sorted out by Classify: `vis` the general ones, `inv` those out of view and `cs` their last input.
+// The keys sorted out by Classify: `vis` the general ones' indices, `cs` the last input of those out of view
+// (the loops over them need nothing else).
 struct Scratch {
   std::vector<float> xt, qt, kt, vt, dqt, dkt, dvt, dxt, pad, s, dqv, dot, cs;
-  std::vector<int64_t> vis, inv;
+  std::vector<int64_t> vis;
   int64_t nvis = 0, ninv = 0;
   float cs_max = -INFINITY, cs_min = INFINITY;  // over `cs` (NaN skipped)
   explicit Scratch(const Shape& sh)
       : xt(sh.d * sh.np), qt(sh.d * sh.np), kt(sh.d * sh.np), vt(sh.d * sh.np), dqt(sh.d * sh.np),
         dkt(sh.d * sh.np), dvt(sh.d * sh.np), dxt(sh.d * sh.np), pad(sh.np, -INFINITY), s(sh.n * kLanes),
-        dqv(2 * sh.n * sh.d * kLanes), dot(sh.n), cs(sh.n), vis(sh.n), inv(sh.n) {
+        dqv(2 * sh.n * sh.d * kLanes), dot(sh.n), cs(sh.n), vis(sh.n) {
     std::fill(pad.begin(), pad.begin() + sh.n, 0.0f);  // the padded keys score -inf: weight 0
   }
 };
 
-// Sorts one environment's keys: `inv` those whose first d - 1 inputs are exactly 0 (NaN is not), `vis` the rest.
+// Sorts one environment's keys: out of view those whose first d - 1 inputs are exactly 0 (NaN is not), `vis` the rest.
 template <int D>
 void Classify(const float* x, Scratch& sc, const Shape& sh) {
   sc.nvis = sc.ninv = 0;
@@ -93,8 +94,7 @@ void Classify(const float* x, Scratch& sc, const Shape& sh) {
       const float c = x[j * D + D - 1];
       sc.cs_max = c > sc.cs_max ? c : sc.cs_max;
       sc.cs_min = c < sc.cs_min ? c : sc.cs_min;
-      sc.cs[sc.ninv] = c;
-      sc.inv[sc.ninv++] = j;
+      sc.cs[sc.ninv++] = c;
     } else {
       sc.vis[sc.nvis++] = j;
     }
