@@ -80,6 +80,8 @@ def assert_user_error(r, msg):
     (["weight_grad=once"], "weight_grad='once': must be one of hoisted, per_step"),
     (["hide_target=1.5"], "hide_target=1.5: a share of the training episodes, from 0 to 1"),
     (["hide_target=0.5", "model=mjolnir"], "hide_target is SSNet's (its rows input and partial reward); model=mjolnir"),
+    (["hidden_partial_reward=false"],
+     "hidden_partial_reward=false acts only in the episodes that hide_target hides; hide_target=0"),
     (["shuffle_rows=2"], "shuffle_rows=2.0: a share of the training episodes, from 0 to 1"),
     (["shuffle_rows=1", "model=zs_baseline"], "shuffle_rows is SSNet's (its rows input); model=zs_baseline"),
     (["rollout_steps=31"], "rollout_steps=31: must not exceed the training episode limit of 30 steps"),

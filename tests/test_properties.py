@@ -91,13 +91,15 @@ def hidden_view_cs(ref, pose, target, own_row):
 
 
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(seed=st.integers(0, 2 ** 31 - 1), actions=st.lists(st.integers(0, 5), min_size=1, max_size=70))
-def test_hidden_target_episodes(world, seed, actions):
+@given(seed=st.integers(0, 2 ** 31 - 1), actions=st.lists(st.integers(0, 5), min_size=1, max_size=70),
+       partial=st.booleans())
+def test_hidden_target_episodes(world, seed, actions, partial):
     """hide_target=1: every episode hides its target's own row: the observation is the plain one with that row
     read as a class out of view, [0, 0, 0, 0, the median of the other rows' CS to the target], and its own
-    sightings earn no partial reward; success is unchanged."""
+    sightings earn no partial reward; with hidden_partial_reward=false no sighting does (only the step
+    penalty); success is unchanged."""
     b, p, reset, step, observe, ref = world
-    p = p.replace(hide_target=jnp.float32(1.0))
+    p = p.replace(hide_target=jnp.float32(1.0), hidden_partial_reward=jnp.asarray(partial))
     own_rows = np.asarray(p.target_row)
     key = jax.random.PRNGKey(seed)
     state, obs = reset(p, key)
@@ -114,10 +116,11 @@ def test_hidden_target_episodes(world, seed, actions):
         visible = bool((success_bits[int(prev.pose)] >> int(prev.target)) & 1)
         assert bool(info["success"]) == (a == 5 and visible)
         cs = hidden_view_cs(ref, int(next_pose[int(prev.pose), a]), int(prev.target), own)
-        if a != 5 and cs > float(prev.cs_max):
+        if a != 5 and partial and cs > float(prev.cs_max):
             assert float(reward) == pytest.approx(SCALE * cs, abs=1e-6)
         elif a != 5:
             assert float(reward) == pytest.approx(-0.01)
+            assert float(state.cs_max) == (float(prev.cs_max) if not bool(done) else 0.0)
 
 
 def test_hide_target_share_leaves_the_draws_alone(world):

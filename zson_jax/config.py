@@ -23,6 +23,7 @@ class TrainConfig:
     partial_reward: bool = True  # the semantic reward for seeing objects similar to the target (false: ablation)
     partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
     hide_target: float = 0.0  # share of training episodes whose target's own row is hidden (SSNet; beyond the paper)
+    hidden_partial_reward: bool = True  # the partial reward in those episodes (false: step penalty and success only)
     shuffle_rows: float = 0.0  # share of training episodes whose detection rows are permuted (SSNet; beyond the paper)
     seed: int = 0  # fixes parameters, episodes and sampled actions
     # the recipe (docs/training.md, "Choosing the recipe"): 16 environments x 5 steps, lr 1e-3 falling to 1e-4
@@ -73,7 +74,7 @@ LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "",
                    "attention": "xla", "weight_grad": "per_step", "attention_kernel_from": 64,
                    # added with their defaults equal to what runs computed before them, so that those resume
                    "hide_target": 0.0, "lr_final_scale": 1.0, "lr_decay_episodes": 900_000, "entropy_floor": 0.0,
-                   "entropy_floor_coef": 0.1, "shuffle_rows": 0.0}
+                   "entropy_floor_coef": 0.1, "shuffle_rows": 0.0, "hidden_partial_reward": True}
 
 
 def from_saved(saved: dict) -> dict:
@@ -213,6 +214,8 @@ def validate(cfg):
             raise UserError(f"{k}={getattr(cfg, k)}: a share of the training episodes, from 0 to 1")
         if getattr(cfg, "model", "ssnet") != "ssnet":
             raise UserError(f"{k} is SSNet's ({what}); model={cfg.model}")
+    if not getattr(cfg, "hidden_partial_reward", True) and getattr(cfg, "hide_target", 0.0) == 0.0:
+        raise UserError("hidden_partial_reward=false acts only in the episodes that hide_target hides; hide_target=0")
     if hasattr(cfg, "weight_grad"):
         from zson_jax.learning import WEIGHT_GRADS
 

@@ -75,6 +75,7 @@ class EnvParams:
     partial_reward_scale: jax.Array  # () float, traced so that sweeps can vary it
     partial_reward: jax.Array  # () bool, traced: the ablation without the partial reward shares the program
     hide_target: jax.Array  # () float, traced: the share of training episodes whose target row is hidden
+    hidden_partial_reward: jax.Array  # () bool, traced: the partial reward in those episodes (false: none there)
     shuffle_rows: jax.Array  # () float, traced: the share of training episodes whose input rows are permuted
     extra: dict = struct.field(default_factory=dict)  # per-split tables of one model (ModelSpec.tables)
 
@@ -181,7 +182,8 @@ def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, pack
                                   .astype(np.int32)),
                      num_rooms=dev(np.int32((counts > 0).sum())),
                      partial_reward_scale=dev(np.float32(1.0)), partial_reward=dev(np.bool_(True)),
-                     hide_target=dev(np.float32(0.0)), shuffle_rows=dev(np.float32(0.0)),
+                     hide_target=dev(np.float32(0.0)), hidden_partial_reward=dev(np.bool_(True)),
+                     shuffle_rows=dev(np.float32(0.0)),
                      extra=dev(tables(bank, split, glove_path, package)) if tables else {})
 
 
@@ -383,7 +385,7 @@ def transition(cfg: EnvConfig, params: EnvParams, state: EnvState, action):
     is_done = action == DONE
     success = is_done & target_visible(params, state.pose, state.target)
     gain, value, after = (cfg.partial or semantic_reward)(params, state, nxt)
-    gain = gain & params.partial_reward
+    gain = gain & params.partial_reward & (params.hidden_partial_reward | ~state.hidden)
     reward = jnp.where(is_done, jnp.where(success, SUCCESS_REWARD, 0.0), jnp.where(gain, value, STEP_PENALTY))
     t = state.t + 1
     new = jax.tree.map(lambda a, b: jnp.where(gain, a, b), after, state).replace(pose=nxt, t=t)
