@@ -32,6 +32,14 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=weight)
 
 
+def randn(seed, shape):
+    """Standard normal float32 test data from numpy: no threefry program to compile per shape, as
+    jax.random.normal has."""
+    import jax.numpy as jnp
+
+    return jnp.asarray(np.random.default_rng(seed).standard_normal(shape, dtype=np.float32))
+
+
 def obj(oid, otype, lo, hi, openable=False, is_open=False, parents=()):
     lo, hi = np.array(lo, float), np.array(hi, float)
     c = (lo + hi) / 2

@@ -357,15 +357,16 @@ def test_nan_in_training_stops_with_last_good_checkpoint(tmp_path):
 
 @pytest.mark.heavy(15)
 def test_bench_prints_one_json_line():
-    r = call("zson_jax.bench", "num_envs=8", "rollout_steps=4", "updates_per_call=2", "env_steps_per_call=10",
-            "repeats=1", "matmul_size=256", "eval_episodes_per_room=2")
+    # TINY's split and sizes: its training program and evaluator are the command-line tests' own
+    r = call("zson_jax.bench", "split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2",
+             "env_steps_per_call=10", "repeats=1", "matmul_size=256", "eval_episodes_per_room=2")
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
     for k in ("env_sps", "train_sps", "num_envs", "rollout_steps", "compile_s", "peak_rss_mb", "flops_per_step",
               "matmul_gflops", "matmul_bf16_gflops", "mfu", "mfu_bf16", "eval_episodes_per_s", "eval_compile_s"):
         assert k in out and out[k] >= 0, k
-    assert out["num_envs"] == 8 and out["flops_per_step"] > 1e6  # an LSTM 512 forward alone is ~4 MFLOP
-    assert out["eval_episodes"] == 16 and out["eval_episodes_per_s"] > 0  # 2 per room type and group, 14_8
+    assert out["num_envs"] == 4 and out["flops_per_step"] > 1e6  # an LSTM 512 forward alone is ~4 MFLOP
+    assert out["eval_episodes"] == 16 and out["eval_episodes_per_s"] > 0  # 2 per room type and group
     assert out["observe"] == "kernel"  # auto takes the kernel here (a compiler is installed)
     assert_user_error(call("zson_jax.bench", "num_envs=x"), "expected a value of type int")
 

@@ -99,15 +99,18 @@ def test_step_is_the_same_with_either_path(params):
 
 @pytest.mark.heavy(25)
 def test_training_is_bit_identical_with_either_observation_path_and_follows_xla_with_the_attention_kernel(params):
-    """Three updates of 16 environments from the same key, three programs: the observation kernel against XLA's
+    """Two updates from the same key at test_cli.TINY's sizes (its program, the observation kernel with XLA's
+    attention, is one the command-line tests compile too), three programs: the observation kernel against XLA's
     observation (both with XLA's attention) bit for bit; then the attention kernel against XLA's attention (both
     with the observation kernel), whose parameters differ by float32 rounding only, its backward the weights-only
     one (the observations take no gradient)."""
-    ep = params["14_8"]
+    ep = params["18_4"]
+    assert E.use_kernel(E.EnvConfig(num_rows=97))  # auto (the command line's setting, hence its program) is the kernel
     out = {}
     for observe, attention in (("xla", "xla"), ("kernel", "xla"), ("kernel", "kernel")):
-        static = Lr.StaticConfig(env=E.EnvConfig(num_rows=93, observe=observe), num_envs=16, rollout_steps=10,
-                                 updates_per_call=3, attention=attention)
+        static = Lr.StaticConfig(env=E.EnvConfig(num_rows=97, observe="auto" if observe == "kernel" else observe),
+                                 num_envs=4, rollout_steps=5, updates_per_call=2, matmul_dtype="bfloat16",
+                                 attention=attention)
         init, _, chunk, _, _ = Lr.make_train(static)
         hp = Lr.HParams.make(lr=1e-3)
         runner0 = jax.jit(init)(jax.random.PRNGKey(0), hp, ep)

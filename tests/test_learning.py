@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import randn
 
 from zson_jax import env as E
 from zson_jax import learning as Lr
@@ -52,7 +53,7 @@ def test_gae_against_numpy_loop():
 def test_lstm_carry_reset_on_first():
     model = SSNet()
     B, n = 3, 7
-    obs = jax.random.normal(jax.random.PRNGKey(0), (B, n, 5))
+    obs = randn(0, (B, n, 5))
     params = model.init(jax.random.PRNGKey(1), lstm_carry(B), obs, jnp.zeros((B, 6)))
     carry = jax.tree.map(lambda x: x + 1.0, lstm_carry(B))
     probs = jnp.full((B, 6), 1 / 6)
@@ -72,7 +73,7 @@ def test_lstm_carry_reset_on_first():
 def test_ssnet_attention_matches_numpy():
     model = SSNet()
     B, n = 2, 4
-    obs = jax.random.normal(jax.random.PRNGKey(3), (B, n, 5))
+    obs = randn(3, (B, n, 5))
     params = model.init(jax.random.PRNGKey(4), lstm_carry(B), obs, jnp.zeros((B, 6)))
     p = jax.tree.map(np.asarray, params["params"])
     o = np.asarray(obs)
@@ -174,7 +175,7 @@ def test_attention_backward_matches_autodiff():
     def plain(q, k, v):
         return jnp.einsum("bnm,bmd->bnd", jax.nn.softmax(jnp.einsum("bnd,bmd->bnm", q, k), -1), v)
 
-    q, k, v, w = (jax.random.normal(jax.random.PRNGKey(i), (3, 7, 5)) for i in range(4))
+    q, k, v, w = (randn(i, (3, 7, 5)) for i in range(4))
     np.testing.assert_array_equal(attend(q, k, v), plain(q, k, v))  # the forward is the same computation
     loss = lambda f: lambda q, k, v: (f(q, k, v) * w).sum()  # noqa: E731
     got = jax.grad(loss(attend), argnums=(0, 1, 2))(q, k, v)
@@ -185,9 +186,9 @@ def test_attention_backward_matches_autodiff():
 
 def test_bf16_matmul_value_and_gradients():
     """bfloat16 operands, float32 sums: value and both gradients within bfloat16 rounding of float32."""
-    x = jax.random.normal(jax.random.PRNGKey(0), (16, 40))
-    w = jax.random.normal(jax.random.PRNGKey(1), (40, 24))
-    g = jax.random.normal(jax.random.PRNGKey(2), (16, 24))
+    x = randn(0, (16, 40))
+    w = randn(1, (40, 24))
+    g = randn(2, (16, 24))
     y = bf16_matmul(x, w)
     assert y.dtype == jnp.float32
     xb, wb = (np.asarray(a.astype(jnp.bfloat16)).astype(np.float64) for a in (x, w))
@@ -223,16 +224,15 @@ def test_lstm_gates_are_autodiffs_bit_for_bit():
         c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
         return c, jax.nn.sigmoid(o) * jnp.tanh(c)
 
-    k = jax.random.split(jax.random.PRNGKey(0), 5)
-    z, c = 3 * jax.random.normal(k[0], (6, 32)), jax.random.normal(k[1], (6, 8))
-    ct = (jax.random.normal(k[2], (6, 8)), jax.random.normal(k[3], (6, 8)))
+    z, c = 3 * randn(0, (6, 32)), randn(1, (6, 8))
+    ct = (randn(2, (6, 8)), randn(3, (6, 8)))
     for fn in (lambda f, *a: f(*a), lambda f, *a: jax.jit(f)(*a)):
         got = fn(lambda z, c: jax.vjp(lstm_gates, z, c)[1](ct), z, c)
         want = fn(lambda z, c: jax.vjp(plain, z, c)[1](ct), z, c)
         chex.assert_trees_all_equal(got, want)
         chex.assert_trees_all_equal(fn(lstm_gates, z, c), fn(plain, z, c))
 
-    w = 0.1 * jax.random.normal(k[4], (8, 32))
+    w = 0.1 * randn(4, (8, 32))
 
     def loss(gates, zs, c):
         def step(carry, zt):
@@ -241,7 +241,7 @@ def test_lstm_gates_are_autodiffs_bit_for_bit():
         (c, _), hs = jax.lax.scan(step, (c, jnp.zeros_like(c)), zs)
         return (hs ** 2).sum() + c.sum()
 
-    zs = jax.random.normal(k[0], (5, 6, 32))
+    zs = randn(5, (5, 6, 32))
     chex.assert_trees_all_equal(jax.jit(jax.grad(lambda *a: loss(lstm_gates, *a), (0, 1)))(zs, c),
                                 jax.jit(jax.grad(lambda *a: loss(plain, *a), (0, 1)))(zs, c))
 
@@ -250,11 +250,11 @@ def test_packed_bf16_gate_cotangent():
     """The bfloat16 LSTM's zero tap carries the gate cotangent as bfloat16 pairs in float32 words: unpacked it is
     the cotangent rounded to bfloat16, bit for bit (so the hoisted weight gradient's bits do not change), and the
     tap leaves the forward and z's own cotangent as they are."""
-    g = jax.random.normal(jax.random.PRNGKey(0), (3, 4, 10)) * jnp.array([1e-30, 1.0, 1e30, 0.0, -0.0] * 2)
+    g = randn(0, (3, 4, 10)) * jnp.array([1e-30, 1.0, 1e30, 0.0, -0.0] * 2)
     packed = pack_bf16(g)
     assert packed.shape == (3, 4, 5) and packed.dtype == jnp.float32
     chex.assert_trees_all_equal(unpack_bf16(packed), g.astype(jnp.bfloat16))
-    z, tap = jax.random.normal(jax.random.PRNGKey(1), (4, 10)), jnp.zeros((4, 5))
+    z, tap = randn(1, (4, 10)), jnp.zeros((4, 5))
     chex.assert_trees_all_equal(bf16_tap(z, tap), z)
     dz, dtap = jax.grad(lambda z, t: (bf16_tap(z, t) * g[0]).sum(), (0, 1))(z, tap)
     chex.assert_trees_all_equal(dz, g[0])

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import randn
 
 from zson_jax import env as E
 from zson_jax import learning as Lr
@@ -121,9 +122,7 @@ def test_gcn_against_numpy_version_of_the_release():
 
 def test_first_layer_backward_matches_autodiff():
     """MJOLNIR's hand-written first-layer backward (sums as matrix products) against autodiff of the formula."""
-    k = jax.random.split(jax.random.PRNGKey(7), 4)
-    a1, u, c, w = jax.random.normal(k[0], (5,)), jax.random.normal(k[1], (3, 4)), jax.random.normal(k[2], (5, 4)), \
-        jax.random.normal(k[3], (5, 3, 4))
+    a1, u, c, w = randn(7, (5,)), randn(8, (3, 4)), randn(9, (5, 4)), randn(10, (5, 3, 4))
     plain = lambda a1, u, c: jax.nn.relu(a1[:, None, None] * u[None] + c[:, None, :])  # noqa: E731
     np.testing.assert_array_equal(mjolnir.first_layer(a1, u, c), plain(a1, u, c))
     loss = lambda f: lambda *x: (f(*x) * w).sum()  # noqa: E731
