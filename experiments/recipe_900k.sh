@@ -14,13 +14,15 @@
 #   r17: lr 1e-3 decayed linearly to 0 over the 900,000 episodes, with r11's entropy floor, evaluations every 50,000
 #   r24: r11 with the target's row hidden in a quarter of the episodes and no partial reward in those
 #        (hide_target=0.25 hidden_partial_reward=false: recipe_18_4_r21 at 100,000-150,000 episodes)
+#   r25: r24 with seeds 3, 4 and 5 (does r21's setting keep every seed stopping for unseen targets beyond 0-2?)
 # Each study spells out its schedule and floor, so that it keeps its settings (and resumes) whatever the defaults.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24 [core] [runs_dir] [split]}
+study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25 [core] [runs_dir] [split]}
 core=${2:-0}
 runs=${3:-runs}
 split=${4:-14_8}
+seeds=0,1,2
 case "$study" in
   r9) extra="lr=3e-4 lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0" ;;
   r10) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0" ;;
@@ -29,8 +31,10 @@ case "$study" in
   r13) extra="lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0 shuffle_rows=1 eval_every=50000" ;;
   r17) extra="lr_final_scale=0 lr_decay_episodes=900000 entropy_floor=0.5 eval_every=50000" ;;
   r24) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false eval_every=50000" ;;
-  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24)" >&2; exit 2 ;;
+  r25) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false eval_every=50000"
+       seeds=3,4,5 ;;
+  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25)" >&2; exit 2 ;;
 esac
 export XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 exec taskset -c "$core" "${PY:-.venv/bin/python}" -m zson_jax.sweep out_dir="$runs/recipe_${split}_$study" \
-  split="$split" preset=paper seed=0,1,2 $extra eval_scenes=val+test resume=true
+  split="$split" preset=paper seed=$seeds $extra eval_scenes=val+test resume=true
