@@ -33,11 +33,11 @@ def pytest_collection_modifyitems(config, items):
 
 
 def randn(seed, shape):
-    """Standard normal float32 test data from numpy: no threefry program to compile per shape, as
-    jax.random.normal has."""
-    import jax.numpy as jnp
+    """Standard normal float32 test data from numpy, put on the device as it is: no threefry program (nor, with
+    device_put, a conversion program) to compile per shape, as jax.random.normal and jnp.asarray have."""
+    import jax
 
-    return jnp.asarray(np.random.default_rng(seed).standard_normal(shape, dtype=np.float32))
+    return jax.device_put(np.random.default_rng(seed).standard_normal(shape, dtype=np.float32))
 
 
 def obj(oid, otype, lo, hi, openable=False, is_open=False, parents=()):
