@@ -3,8 +3,9 @@
 # the validation and the test scenes): `experiments/recipe_900k.sh STUDY [CORE] [RUNS] [SPLIT]`, one XLA thread
 # pinned to CORE (two studies side by side, one per core, go 1.4x faster than one after the other:
 # docs/performance.md), into RUNS/recipe_SPLIT_STUDY (default runs/, split 14_8). Resumable: run it again with
-# the same arguments. A study takes 15-17 hours on the AMD EPYC of 2026-12-17 (about 900 episodes a minute per
-# member, two studies side by side), several sessions: its checkpoints carry it over where the machine is kept.
+# the same arguments. A study, two side by side: about 3-3.5 hours on a Zen 5 EPYC, about 12 on the Zen 3 EPYC of
+# 2026-12-20 (about 1,200 episodes a minute per member), 15-17 on that of 2026-12-17, at the code of each date;
+# longer than a session, its checkpoints carry it over only where the machine (and RUNS) is kept.
 #   r9:  lr 3e-4, constant
 #   r10: lr 1e-3, decayed linearly to 1e-4 over the first 300,000 episodes, then constant
 #   r11: r10 with an entropy floor of 0.5 nats, evaluations every 50,000 episodes (the default since d0b1f00)
