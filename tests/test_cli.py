@@ -91,6 +91,15 @@ def test_train_bad_input(args, msg):
     assert_user_error(call("zson_jax.train", *args), msg)
 
 
+def test_a_key_given_twice_takes_its_last_value():
+    # as argparse does (scripts and these tests append overrides to a shared list); a sweep refuses it (test_sweep)
+    from zson_jax.config import TrainConfig, parse_overrides
+
+    cfg = parse_overrides(TrainConfig, ["preset=quick", "seed=1", "lr=2e-3", "seed=2"])
+    assert (cfg.seed, cfg.lr) == (2, 2e-3)
+    assert_user_error(call("zson_jax.train", "seed=1", "seed=x"), "seed='x': expected a value of type int")
+
+
 def test_bad_input_from_the_real_command_line():
     assert_user_error(run("zson_jax.train", "num_env=4"), "unknown key 'num_env' (did you mean: num_envs")
 
