@@ -292,3 +292,25 @@ def test_reset_draws_only_usable_episodes_uniformly(bank):
             assert abs(pos[np.asarray(states.slot)[in_s0] == k].mean() / (npos - 1) - 0.5) < 0.08
         for r in range(len(ROOM_TYPES)):
             assert np.abs(np.bincount(rot[rooms == r], minlength=NUM_ROT) / (rooms == r).sum() - 1 / NUM_ROT).max() < 0.02
+
+
+def test_holdout_val_trains_on_the_other_training_scenes_only(bank):
+    """holdout_val=true: resets draw every usable training scene but the validation ones (vocab.VAL_SCENES), so
+    that scenes=val measures rooms never trained in; off (every run before the key), val's scenes are drawn too."""
+    from zson_jax.config import TrainConfig, from_saved, parse_overrides
+    from zson_jax.run import Experiment
+    from zson_jax.vocab import TRAIN_SCENES, VAL_SCENES
+
+    b, info = bank
+    ex = Experiment(parse_overrides(TrainConfig, ["split=18_4", "holdout_val=true"]), bank)
+    n = 20000
+    draw = jax.jit(jax.vmap(lambda p, w: E.reset_from_words(ex.env_cfg, p, w), in_axes=(None, 0)))
+    states, _ = draw(ex.env_params, E.reset_words(jax.random.PRNGKey(5), n))
+    drawn = set(np.array(info["scenes"])[np.asarray(states.scene)])
+    full = E.make_params(b, ex.split)
+    rs, cnt = np.asarray(full.room_scenes), np.asarray(full.room_num_scenes)
+    usable = {info["scenes"][i] for r in range(len(cnt)) for i in rs[r, :cnt[r]]}
+    assert len(VAL_SCENES) == 20 and usable & set(VAL_SCENES) and drawn <= set(TRAIN_SCENES)
+    assert drawn == usable - set(VAL_SCENES)
+    chex.assert_shape(ex.env_params.room_scenes, (4, 15))
+    assert from_saved({})["holdout_val"] is False

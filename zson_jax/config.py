@@ -25,6 +25,7 @@ class TrainConfig:
     hide_target: float = 0.0  # share of training episodes whose target's own row is hidden (SSNet; beyond the paper)
     hidden_partial_reward: bool = True  # the partial reward in those episodes (false: step penalty and success only)
     shuffle_rows: float = 0.0  # share of training episodes whose detection rows are permuted (SSNet; beyond the paper)
+    holdout_val: bool = False  # train without the validation scenes, so that scenes=val measures rooms never trained in
     seed: int = 0  # fixes parameters, episodes and sampled actions
     # the recipe (docs/training.md, "Choosing the recipe"): 16 environments x 5 steps, lr 1e-3 falling to 1e-4
     # over the first 300,000 episodes, an entropy floor of 0.5 nats (study r11, chosen on the validation scenes)
@@ -74,7 +75,8 @@ LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "",
                    "attention": "xla", "weight_grad": "per_step", "attention_kernel_from": 64,
                    # added with their defaults equal to what runs computed before them, so that those resume
                    "hide_target": 0.0, "lr_final_scale": 1.0, "lr_decay_episodes": 900_000, "entropy_floor": 0.0,
-                   "entropy_floor_coef": 0.1, "shuffle_rows": 0.0, "hidden_partial_reward": True}
+                   "entropy_floor_coef": 0.1, "shuffle_rows": 0.0, "hidden_partial_reward": True,
+                   "holdout_val": False}
 
 
 def from_saved(saved: dict) -> dict:

@@ -99,16 +99,17 @@ _PARAMS = Recent(4)  # the last few (bank, split, ...) arrays of this process
 
 
 def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_path=None, train=True,
-                tables=None, package=None, partial_reward=True) -> EnvParams:
-    """Device arrays for a split. `train=False` gives the same params with the slot mask of the test scenes.
+                tables=None, package=None, partial_reward=True, exclude=()) -> EnvParams:
+    """Device arrays for a split. `train=False` gives the same params with the slot mask of the test scenes;
+    `exclude`: indices of the bank's scenes that reset never draws (holdout_val: the validation scenes).
     `tables(bank, split, glove_path, package)`: a model's own per-split arrays (ModelSpec.tables), kept in
     `extra`; `package`: the scene file the bank was compiled from (None: the packaged one). The arrays of the
     last few calls are kept (slow to build): the experiments of a sweep or of the tests share them."""
     key = (id(bank), split.name, tuple(split.rows), tuple(split.seen), _file_key(glove_path), train, tables,
-           _file_key(package))
+           _file_key(package), tuple(exclude))
     hit = _PARAMS.get(key)
     if hit is None or hit[0] is not bank:  # the bank itself is kept in the entry, so its id is not reused
-        hit = _PARAMS.put(key, (bank, _build_params(bank, split, glove_path, train, tables, package)))
+        hit = _PARAMS.put(key, (bank, _build_params(bank, split, glove_path, train, tables, package, exclude)))
     return hit[1].replace(partial_reward_scale=jax.device_put(np.float32(partial_reward_scale)),
                           partial_reward=jax.device_put(np.bool_(partial_reward)))
 
@@ -123,13 +124,14 @@ def _file_key(path):
     return str(path), st.st_mtime_ns, st.st_size
 
 
-def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, package) -> EnvParams:
+def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, package, exclude=()) -> EnvParams:
     cos = cosine_matrix(glove_path)[list(split.rows)]
     row_of_vocab = -np.ones(102, np.int32)
     row_of_vocab[list(split.rows)] = np.arange(len(split.rows))
     seen = np.array([[t >= 0 and TARGETS[t] in split.seen for t in row] for row in np.asarray(bank.target_id)])
     slot_ok = seen & np.asarray(bank.target_ok)
     usable = slot_ok.any(1) & (np.asarray(bank.is_train) == train)
+    usable[list(exclude)] = False
     if not usable.any():
         raise UserError(f"no {'training' if train else 'test'} scene has a seen target of split {split.name} that can "
                         f"be found")

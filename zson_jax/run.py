@@ -94,7 +94,9 @@ class Experiment:
         # its scale are traced (HParams), so the arrays' own copies are never read in training.
         self.env_params = E.make_params(self.bank, self.split, cfg.partial_reward_scale, cfg.glove or None,
                                         tables=self.spec.tables, package=self.info.get("package"),
-                                        partial_reward=cfg.partial_reward)
+                                        partial_reward=cfg.partial_reward,
+                                        exclude=tuple(np.flatnonzero(EV.scene_pool(self.bank, "val")))
+                                        if cfg.holdout_val else ())
         self.static = static_config(cfg, self.env_cfg)
         self.hp = hparams(cfg)
         if self.spec.trainable:
