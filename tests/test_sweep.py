@@ -109,6 +109,8 @@ def test_custom_splits_in_a_sweep_use_semicolons():
     assert [len(g) for g in groups] == [4, 4]  # num_envs fixes shapes: two programs of four vmapped members
     groups = sweep.programs(sweep.parse(["seed=0,1", "lr_final_scale=1,0.1", "lr_decay_episodes=1000,2000"])[1])
     assert [len(g) for g in groups] == [8]  # the schedule is traced: one program
+    groups = sweep.programs(sweep.parse(["seed=0,1", "holdout_val=true,false"])[1])
+    assert [len(g) for g in groups] == [2, 2]  # the training scenes' table changes shape: a program each
 
 
 def test_memory_refusal_before_anything_is_written(tmp_path, monkeypatch):
