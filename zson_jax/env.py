@@ -124,7 +124,7 @@ def _file_key(path):
     return str(path), st.st_mtime_ns, st.st_size
 
 
-def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, package, exclude=()) -> EnvParams:
+def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, package, exclude) -> EnvParams:
     cos = cosine_matrix(glove_path)[list(split.rows)]
     row_of_vocab = -np.ones(102, np.int32)
     row_of_vocab[list(split.rows)] = np.arange(len(split.rows))

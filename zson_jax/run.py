@@ -92,11 +92,10 @@ class Experiment:
         self.env_cfg = E.EnvConfig(num_rows=len(self.split.rows), observe=observe)
         # env.make_params keeps the last few splits' arrays (a sweep's programs share them); partial_reward and
         # its scale are traced (HParams), so the arrays' own copies are never read in training.
+        held_out = tuple(np.flatnonzero(EV.scene_pool(self.bank, "val"))) if cfg.holdout_val else ()
         self.env_params = E.make_params(self.bank, self.split, cfg.partial_reward_scale, cfg.glove or None,
                                         tables=self.spec.tables, package=self.info.get("package"),
-                                        partial_reward=cfg.partial_reward,
-                                        exclude=tuple(np.flatnonzero(EV.scene_pool(self.bank, "val")))
-                                        if cfg.holdout_val else ())
+                                        partial_reward=cfg.partial_reward, exclude=held_out)
         self.static = static_config(cfg, self.env_cfg)
         self.hp = hparams(cfg)
         if self.spec.trainable:
