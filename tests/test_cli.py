@@ -83,6 +83,8 @@ def assert_user_error(r, msg):
     (["hidden_partial_reward=false"],
      "hidden_partial_reward=false acts only in the episodes that hide_target hides; hide_target=0"),
     (["shuffle_rows=2"], "shuffle_rows=2.0: a share of the training episodes, from 0 to 1"),
+    (["failed_done_reward=0.5"], "failed_done_reward=0.5: a penalty, at most 0"),
+    (["failed_done_reward=nan"], "failed_done_reward=nan: a penalty, at most 0"),
     (["shuffle_rows=1", "model=zs_baseline"], "shuffle_rows is SSNet's (its rows input); model=zs_baseline"),
     (["rollout_steps=31"], "rollout_steps=31: must not exceed the training episode limit of 30 steps"),
     (["out_dir=/proc/zson"], "is not writable"),

@@ -60,6 +60,11 @@ def test_transitions_and_done(tiny):
     assert bool(term) and bool(succ) and float(r) == 5.0
     _, r, term, _, succ = E.transition(cfg, p, state_at(p, 0, 6), DONE)
     assert bool(term) and not bool(succ) and float(r) == 0.0
+    # failed_done_reward prices the failing Done alone: the success and the other actions' rewards stay
+    q = p.replace(failed_done_reward=jnp.float32(-0.5))
+    cases = (((2, 2), DONE), ((0, 6), DONE), ((0, 6), LEFT), ((0, 2), MOVE))
+    assert [float(E.transition(cfg, q, state_at(q, *at), a)[1]) for at, a in cases] == \
+        [5.0, -0.5] + [float(E.transition(cfg, p, state_at(p, *at), a)[1]) for at, a in cases[2:]]
 
 
 def test_observation_rows_unseen_removal_and_cs(tiny):

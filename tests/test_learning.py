@@ -309,3 +309,28 @@ def test_learning_rate_schedule(small_update):
     chex.assert_trees_all_equal(r2.params, r.params)
     r3, _ = update(r, Lr.HParams.make(lr=1e-3), ep)  # the same state at a constant rate moves
     assert any(np.any(a != b) for a, b in zip(jax.tree.leaves(r3.params), jax.tree.leaves(r.params)))
+
+
+def test_traced_settings_reach_the_environment_and_the_config(small):
+    """Every HParams field that the environment reads is copied onto its arrays by `on`, and run.hparams fills
+    each field from the TrainConfig key of its name: a setting added to one place and not the other fails here."""
+    import dataclasses
+
+    from zson_jax.config import TrainConfig
+    from zson_jax.run import hparams
+
+    _, ep = small
+    names = [f.name for f in dataclasses.fields(Lr.HParams)]
+    shared = [n for n in names if n in {f.name for f in dataclasses.fields(E.EnvParams)}]
+    assert {"partial_reward_scale", "hide_target", "hidden_partial_reward", "failed_done_reward"} <= set(shared)
+    made = {n: np.asarray(getattr(Lr.HParams.make(), n)) for n in names}
+    odd = {n: (~v if v.dtype == bool else v - 0.125) for n, v in made.items()}  # each unlike its default
+    on = Lr.HParams(**{n: jnp.asarray(v) for n, v in odd.items()}).on(ep)
+    for n in shared:
+        assert np.asarray(getattr(on, n)) == odd[n], n
+    odd["lr_decay_episodes"] = np.float32(777)  # an int key in TrainConfig
+    cfg = TrainConfig(**{n: (bool(v) if v.dtype == bool else v.item()) for n, v in odd.items()
+                         if n != "lr_decay_episodes"}, lr_decay_episodes=777)
+    hp = hparams(cfg)
+    for n in names:
+        assert np.asarray(getattr(hp, n)) == odd[n], n

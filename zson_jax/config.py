@@ -24,6 +24,7 @@ class TrainConfig:
     partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
     hide_target: float = 0.0  # share of training episodes whose target's own row is hidden (SSNet; beyond the paper)
     hidden_partial_reward: bool = True  # the partial reward in those episodes (false: step penalty and success only)
+    failed_done_reward: float = 0.0  # the reward of a Done without the target in view (Algorithm 1: 0; beyond the paper)
     shuffle_rows: float = 0.0  # share of training episodes whose detection rows are permuted (SSNet; beyond the paper)
     holdout_val: bool = False  # train without the validation scenes, so that scenes=val measures rooms never trained in
     seed: int = 0  # fixes parameters, episodes and sampled actions
@@ -76,7 +77,7 @@ LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "",
                    # added with their defaults equal to what runs computed before them, so that those resume
                    "hide_target": 0.0, "lr_final_scale": 1.0, "lr_decay_episodes": 900_000, "entropy_floor": 0.0,
                    "entropy_floor_coef": 0.1, "shuffle_rows": 0.0, "hidden_partial_reward": True,
-                   "holdout_val": False}
+                   "holdout_val": False, "failed_done_reward": 0.0}
 
 
 def from_saved(saved: dict) -> dict:
@@ -216,6 +217,9 @@ def validate(cfg):
             raise UserError(f"{k}={getattr(cfg, k)}: a share of the training episodes, from 0 to 1")
         if getattr(cfg, "model", "ssnet") != "ssnet":
             raise UserError(f"{k} is SSNet's ({what}); model={cfg.model}")
+    if not getattr(cfg, "failed_done_reward", 0.0) <= 0.0:
+        raise UserError(f"failed_done_reward={cfg.failed_done_reward}: a penalty, at most 0 (a reward for failing "
+                        f"would teach Done everywhere)")
     if not getattr(cfg, "hidden_partial_reward", True) and getattr(cfg, "hide_target", 0.0) == 0.0:
         raise UserError("hidden_partial_reward=false acts only in the episodes that hide_target hides; hide_target=0")
     if hasattr(cfg, "weight_grad"):

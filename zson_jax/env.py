@@ -76,6 +76,7 @@ class EnvParams:
     partial_reward: jax.Array  # () bool, traced: the ablation without the partial reward shares the program
     hide_target: jax.Array  # () float, traced: the share of training episodes whose target row is hidden
     hidden_partial_reward: jax.Array  # () bool, traced: the partial reward in those episodes (false: none there)
+    failed_done_reward: jax.Array  # () float, traced: the reward of a Done without the target in view (Algorithm 1: 0)
     shuffle_rows: jax.Array  # () float, traced: the share of training episodes whose input rows are permuted
     extra: dict = struct.field(default_factory=dict)  # per-split tables of one model (ModelSpec.tables)
 
@@ -185,7 +186,7 @@ def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, pack
                      num_rooms=dev(np.int32((counts > 0).sum())),
                      partial_reward_scale=dev(np.float32(1.0)), partial_reward=dev(np.bool_(True)),
                      hide_target=dev(np.float32(0.0)), hidden_partial_reward=dev(np.bool_(True)),
-                     shuffle_rows=dev(np.float32(0.0)),
+                     shuffle_rows=dev(np.float32(0.0)), failed_done_reward=dev(np.float32(0.0)),
                      extra=dev(tables(bank, split, glove_path, package)) if tables else {})
 
 
@@ -388,7 +389,8 @@ def transition(cfg: EnvConfig, params: EnvParams, state: EnvState, action):
     success = is_done & target_visible(params, state.pose, state.target)
     gain, value, after = (cfg.partial or semantic_reward)(params, state, nxt)
     gain = gain & params.partial_reward & (params.hidden_partial_reward | ~state.hidden)
-    reward = jnp.where(is_done, jnp.where(success, SUCCESS_REWARD, 0.0), jnp.where(gain, value, STEP_PENALTY))
+    reward = jnp.where(is_done, jnp.where(success, SUCCESS_REWARD, params.failed_done_reward),
+                       jnp.where(gain, value, STEP_PENALTY))
     t = state.t + 1
     new = jax.tree.map(lambda a, b: jnp.where(gain, a, b), after, state).replace(pose=nxt, t=t)
     truncated = ~is_done & (t >= state.max_steps)

@@ -75,7 +75,8 @@ def sharded(cfg: TrainConfig) -> bool:
 def hparams(cfg: TrainConfig) -> Lr.HParams:
     return Lr.HParams.make(cfg.lr, cfg.entropy_coef, cfg.value_coef, cfg.gamma, cfg.gae_tau, cfg.partial_reward_scale,
                            cfg.partial_reward, cfg.hide_target, cfg.lr_final_scale, cfg.lr_decay_episodes,
-                           cfg.entropy_floor, cfg.entropy_floor_coef, cfg.shuffle_rows, cfg.hidden_partial_reward)
+                           cfg.entropy_floor, cfg.entropy_floor_coef, cfg.shuffle_rows, cfg.hidden_partial_reward,
+                           cfg.failed_done_reward)
 
 
 class Experiment:
