@@ -18,10 +18,12 @@
 #   r25: r24 with seeds 3, 4 and 5 (does r21's setting keep every seed stopping for unseen targets beyond 0-2?)
 #   r26: r11 trained without the validation scenes (holdout_val=true), so that val measures unseen rooms as test does
 #   r27: r24 trained without the validation scenes (r24's lead on val, known rooms, was not seen on the test scenes)
+#   r28: r27 with a failed Done rewarded -1 (failed_done_reward=-1): against the early Done that ends unseen searches
+#   r29: r26 with a failed Done rewarded -1 (r26-r29: hidden episodes, the penalty, both, neither)
 # Each study spells out its schedule and floor, so that it keeps its settings (and resumes) whatever the defaults.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25|r26|r27 [core] [runs_dir] [split]}
+study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25|r26|r27|r28|r29 [core] [runs_dir] [split]}
 core=${2:-0}
 runs=${3:-runs}
 split=${4:-14_8}
@@ -38,7 +40,9 @@ case "$study" in
        seeds=3,4,5 ;;
   r26) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true eval_every=50000" ;;
   r27) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true eval_every=50000" ;;
-  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27)" >&2; exit 2 ;;
+  r28) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true failed_done_reward=-1 eval_every=50000" ;;
+  r29) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true failed_done_reward=-1 eval_every=50000" ;;
+  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27, r28, r29)" >&2; exit 2 ;;
 esac
 export XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 exec taskset -c "$core" "${PY:-.venv/bin/python}" -m zson_jax.sweep out_dir="$runs/recipe_${split}_$study" \
