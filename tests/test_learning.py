@@ -312,15 +312,18 @@ def test_learning_rate_schedule(small_update):
 
 
 def test_traced_settings_reach_the_environment_and_the_config(small):
-    """Every HParams field that the environment reads is copied onto its arrays by `on`, and run.hparams fills
-    each field from the TrainConfig key of its name: a setting added to one place and not the other fails here."""
+    """Every HParams field that the environment reads is copied onto its arrays by `on`, run.hparams fills each
+    field from the TrainConfig key of its name, and the sweep traces each: a setting added to one place and not
+    the others fails here."""
     import dataclasses
 
     from zson_jax.config import TrainConfig
     from zson_jax.run import hparams
+    from zson_jax.sweep import TRACED
 
     _, ep = small
     names = [f.name for f in dataclasses.fields(Lr.HParams)]
+    assert set(TRACED) == {"seed", *names}  # the sweep vmaps exactly these in one program
     shared = [n for n in names if n in {f.name for f in dataclasses.fields(E.EnvParams)}]
     assert {"partial_reward_scale", "hide_target", "hidden_partial_reward", "failed_done_reward"} <= set(shared)
     made = {n: np.asarray(getattr(Lr.HParams.make(), n)) for n in names}
