@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -73,10 +74,8 @@ def sharded(cfg: TrainConfig) -> bool:
 
 
 def hparams(cfg: TrainConfig) -> Lr.HParams:
-    return Lr.HParams.make(cfg.lr, cfg.entropy_coef, cfg.value_coef, cfg.gamma, cfg.gae_tau, cfg.partial_reward_scale,
-                           cfg.partial_reward, cfg.hide_target, cfg.lr_final_scale, cfg.lr_decay_episodes,
-                           cfg.entropy_floor, cfg.entropy_floor_coef, cfg.shuffle_rows, cfg.hidden_partial_reward,
-                           cfg.failed_done_reward)
+    # Each traced field is named for its TrainConfig key, so the list is derived, not kept twice.
+    return Lr.HParams.make(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(Lr.HParams)})
 
 
 class Experiment:

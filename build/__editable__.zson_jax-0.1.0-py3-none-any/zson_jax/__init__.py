@@ -1,1 +1,0 @@
-/work/main/zson_jax/__init__.py

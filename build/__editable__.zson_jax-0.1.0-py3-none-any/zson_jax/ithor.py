@@ -1,1 +1,0 @@
-/work/main/zson_jax/ithor.py

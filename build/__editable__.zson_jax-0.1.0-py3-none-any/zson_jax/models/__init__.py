@@ -1,1 +1,0 @@
-/work/main/zson_jax/models/__init__.py

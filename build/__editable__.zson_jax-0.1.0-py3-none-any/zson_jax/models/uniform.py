@@ -1,1 +1,0 @@
-/work/main/zson_jax/models/uniform.py
