@@ -86,7 +86,10 @@ def assert_user_error(r, msg):
     (["failed_done_reward=0.5"], "failed_done_reward=0.5: a penalty, at most 0"),
     (["failed_done_reward=nan"], "failed_done_reward=nan: a penalty, at most 0"),
     (["shuffle_rows=1", "model=zs_baseline"], "shuffle_rows is SSNet's (its rows input); model=zs_baseline"),
-    (["rollout_steps=31"], "rollout_steps=31: must not exceed the training episode limit of 30 steps"),
+    (["rollout_steps=31"], "rollout_steps=31: must not exceed the training episode limit train_max_steps=30"),
+    (["rollout_steps=10", "train_max_steps=8"], "rollout_steps=10: must not exceed the training episode limit "
+     "train_max_steps=8"),
+    (["train_max_steps=0"], "train_max_steps=0: must be positive"),
     (["out_dir=/proc/zson"], "is not writable"),
 ])
 def test_train_bad_input(args, msg):

@@ -337,3 +337,15 @@ def test_traced_settings_reach_the_environment_and_the_config(small):
     hp = hparams(cfg)
     for n in names:
         assert np.asarray(getattr(hp, n)) == odd[n], n
+
+
+def test_train_max_steps_is_the_training_environments_limit():
+    """train_max_steps reaches the environment's static limit (the env's truncation at max_steps: test_env), and
+    the evaluation episodes keep their own 100 / 200."""
+    from zson_jax.config import TrainConfig
+    from zson_jax.run import Experiment
+
+    ex = Experiment(TrainConfig(split="18_4", num_envs=4, rollout_steps=5, train_max_steps=12))
+    assert ex.env_cfg.max_steps == 12 and ex.static.env.max_steps == 12
+    assert set(np.unique(np.asarray(ex.episodes(per_room=2)["max_steps"]))) == {100, 200}
+    assert Experiment(TrainConfig(split="18_4", num_envs=4, rollout_steps=5)).env_cfg.max_steps == 30

@@ -26,6 +26,7 @@ class TrainConfig:
     hidden_partial_reward: bool = True  # the partial reward in those episodes (false: step penalty and success only)
     failed_done_reward: float = 0.0  # the reward of a Done without the target in view (Algorithm 1: 0; beyond the paper)
     shuffle_rows: float = 0.0  # share of training episodes whose detection rows are permuted (SSNet; beyond the paper)
+    train_max_steps: int = 30  # actions per training episode at most (the paper's 30; evaluation keeps 100 / 200)
     holdout_val: bool = False  # train without the validation scenes, so that scenes=val measures rooms never trained in
     seed: int = 0  # fixes parameters, episodes and sampled actions
     # the recipe (docs/training.md, "Choosing the recipe"): 16 environments x 5 steps, lr 1e-3 falling to 1e-4
@@ -77,7 +78,7 @@ LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "",
                    # added with their defaults equal to what runs computed before them, so that those resume
                    "hide_target": 0.0, "lr_final_scale": 1.0, "lr_decay_episodes": 900_000, "entropy_floor": 0.0,
                    "entropy_floor_coef": 0.1, "shuffle_rows": 0.0, "hidden_partial_reward": True,
-                   "holdout_val": False, "failed_done_reward": 0.0}
+                   "holdout_val": False, "failed_done_reward": 0.0, "train_max_steps": 30}
 
 
 def from_saved(saved: dict) -> dict:
@@ -157,16 +158,14 @@ def parse_overrides(cls, argv: list[str]):
 
 def validate(cfg):
     positive_int = ("num_envs", "rollout_steps", "total_episodes", "updates_per_call", "checkpoint_every",
-                    "eval_episodes_per_room", "attention_kernel_from")
+                    "eval_episodes_per_room", "attention_kernel_from", "train_max_steps")
     for k in positive_int:
         if hasattr(cfg, k) and getattr(cfg, k) <= 0:
             raise UserError(f"{k}={getattr(cfg, k)}: must be positive")
-    if hasattr(cfg, "rollout_steps"):
-        from zson_jax.env import EnvConfig
-
-        if cfg.rollout_steps > EnvConfig.max_steps:
-            raise UserError(f"rollout_steps={cfg.rollout_steps}: must not exceed the training episode limit "
-                            f"of {EnvConfig.max_steps} steps")
+    limit = getattr(cfg, "train_max_steps", TrainConfig.train_max_steps)  # bench trains with the default limit
+    if hasattr(cfg, "rollout_steps") and cfg.rollout_steps > limit:
+        raise UserError(f"rollout_steps={cfg.rollout_steps}: must not exceed the training episode limit "
+                        f"train_max_steps={limit}")
     if hasattr(cfg, "lr") and not cfg.lr > 0:
         raise UserError(f"lr={cfg.lr}: must be positive")
     for k in ("gamma", "gae_tau"):
