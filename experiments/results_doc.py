@@ -268,68 +268,86 @@ def chosen_on_val(d: Path, members) -> list[str]:
 def recipe_tables(res: Path) -> list[str]:
     """Per recorded sweep whose members evaluated on the validation scenes (eval_scenes=val): per setting, the
     fraction of seeds that take off, the final and best validation SR during training (mean over seeds, and
-    per seed), and the update time; with its learning curves (docs/img/<sweep>.png, one line per seed)."""
-    lines = []
+    per seed), and the update time; with its learning curves (docs/img/<sweep>.png, one line per seed). A study
+    stopped before its end (no evaluation at the end yet) is shown at its latest evaluation during training,
+    and says so."""
+    lines, without = [], []
     for d in sorted(p for p in res.iterdir() if (p / "sweep.json").exists()):
         listing = json.loads((d / "sweep.json").read_text())
         groups: dict[str, list] = {}
+        reached = []  # per member without an end: the episodes its records reach
         for m in listing["members"]:
             f = d / m["dir"] / "metrics.jsonl"
-            if not f.exists() or not (d / m["dir"] / "eval_scenes=val.json").exists():
+            if not f.exists():
                 continue
-            if "val" not in eval_scene_sets(json.loads((d / m["dir"] / "config.json").read_text()).get("eval_scenes",
-                                                                                                       "test")):
+            mcfg = json.loads((d / m["dir"] / "config.json").read_text())
+            if "val" not in eval_scene_sets(mcfg.get("eval_scenes", "test")):
                 continue  # a run that evaluated on the test scenes, with a val evaluation after it (curve_tables)
-            evals = [(r["episodes"], r["eval_val"]) for r in map(json.loads, f.read_text().splitlines())
-                     if "eval_val" in r]
-            final = json.loads((d / m["dir"] / "eval_scenes=val.json").read_text())  # at the end of training
-            evals.append((None, {g: final[g]["L>=1"] for g in ("unseen", "seen")}))
+            rows = [json.loads(ln) for ln in f.read_text().splitlines()]
+            evals = [(r["episodes"], r["eval_val"]) for r in rows if "eval_val" in r]
+            end = d / m["dir"] / "eval_scenes=val.json"
+            if end.exists():  # the evaluation at the end of training
+                final = json.loads(end.read_text())
+                evals.append((None, {g: final[g]["L>=1"] for g in ("unseen", "seen")}))
+            if rows[-1]["episodes"] < mcfg.get("total_episodes", 0):
+                reached.append(rows[-1]["episodes"])
+            if not evals:
+                continue
             secs = sum(json.loads(ln)["seconds"] for ln in (d / m["dir"] / "timing.jsonl").read_text().splitlines())
             key = ", ".join(f"{k}={v}" for k, v in m["settings"].items() if k != "seed") or "(one setting)"
-            groups.setdefault(key, []).append((m["settings"].get("seed"), evals, secs))
+            groups.setdefault(key, []).append((m["settings"].get("seed"), evals, secs, end.exists()))
         if not groups:
+            if reached:
+                without.append(d.name)
             continue
         cfg = from_saved(json.loads((d / listing["members"][0]["dir"] / "config.json").read_text()))
         img = ROOT / "docs" / "img" / f"{d.name}.png"
         from zson_jax.plot import main as plot
 
         plot([f"run_dir={d}", f"out={img}", "seeds=lines"])
+        unfinished = (f" Stopped before its end: the records reach {min(reached):,}-{max(reached):,} episodes per "
+                      f"member, and no evaluation at the end was made, so \"final\" below is the latest evaluation "
+                      f"during training." if reached else "")
         lines += [f"## Recipe study {d.name} (validation scenes)", "", f"`{listing['command']}`", "",
                   f"Split {cfg['split']}, {cfg['total_episodes']:,} episodes per member, evaluations every "
                   f"{cfg['eval_every']:,} episodes on the validation scenes ({cfg['eval_episodes_per_room']} "
-                  f"episodes per room type and group). A seed takes off when its final seen SR is at least "
-                  f"{TAKE_OFF:.0f}% (random actions: about 9%). SR in percent; final (the evaluation at the end) / best "
-                  f"of the evaluations during training and the final one; "
+                  f"episodes per room type and group).{unfinished} A seed takes off when its final seen SR is at "
+                  f"least {TAKE_OFF:.0f}% (random actions: about 9%). SR in percent; final (the evaluation at the "
+                  f"end) / best of the evaluations during training and the final one; "
                   f"per seed in brackets. Update time: of the program its seeds were vmapped in.", "",
                   *earlier_kernel_note(d.name),
                   f"![{d.name}](img/{d.name}.png)", "",
                   "| setting | take off | unseen final / best | seen final / best | update time |",
                   "|---|---|---|---|---|"]
         for key, seeds in groups.items():
-            fin_u = [e[-1][1]["unseen"]["SR"] for _, e, _ in seeds]
-            best_u = [max(v["unseen"]["SR"] for _, v in e) for _, e, _ in seeds]
-            fin_s = [e[-1][1]["seen"]["SR"] for _, e, _ in seeds]
-            best_s = [max(v["seen"]["SR"] for _, v in e) for _, e, _ in seeds]
+            fin_u = [e[-1][1]["unseen"]["SR"] for _, e, _, _ in seeds]
+            best_u = [max(v["unseen"]["SR"] for _, v in e) for _, e, _, _ in seeds]
+            fin_s = [e[-1][1]["seen"]["SR"] for _, e, _, _ in seeds]
+            best_s = [max(v["seen"]["SR"] for _, v in e) for _, e, _, _ in seeds]
             up = sum(f >= TAKE_OFF for f in fin_s)
             per = lambda xs: "[" + ", ".join(f"{x:.1f}" for x in xs) + "]"  # noqa: E731
             mean = statistics.mean
             lines.append(f"| {key} | {up}/{len(seeds)} | {mean(fin_u):.1f} / {mean(best_u):.1f} {per(fin_u)} | "
                          f"{mean(fin_s):.1f} / {mean(best_s):.1f} {per(fin_s)} | "
-                         f"{statistics.mean(s for _, _, s in seeds) / 60:.1f} min |")
+                         f"{statistics.mean(s for _, _, s, _ in seeds) / 60:.1f} min |")
         lines.append("")
         if len(groups) == 1:  # one setting: its SR at every evaluation, seed by seed
             [(key, seeds)] = groups.items()
-            at = [ep for ep, _ in seeds[0][1][:-1]]
+            at = [ep for ep, _ in seeds[0][1] if ep is not None]
+            ended = all(done for *_, done in seeds)
             for g in ("unseen", "seen"):
                 lines += [f"{g.capitalize()} SR at each evaluation (episodes of seed {seeds[0][0]}; the others within "
-                          "a few hundred):", "", "| seed | " + " | ".join(f"{ep:,}" for ep in at) + " | end |",
-                          "|---|" + "---|" * (len(at) + 1)]
-                for seed, e, _ in seeds:
+                          "a few hundred):", "", "| seed | " + " | ".join(f"{ep:,}" for ep in at)
+                          + (" | end |" if ended else " |"), "|---|" + "---|" * (len(at) + ended)]
+                for seed, e, _, _ in seeds:
                     lines.append(f"| {seed} | " + " | ".join(f"{v[g]['SR']:.1f}" for _, v in e) + " |")
                 lines.append("")
         notes = d / "NOTES.md"  # what the study's author concluded, kept through regeneration
         if notes.exists():
             lines += [notes.read_text().strip(), ""]
+    if without:
+        lines += ["Recipe studies stopped before their first evaluation on the validation scenes (records kept, "
+                  "nothing to tabulate): " + ", ".join(without) + ".", ""]
     return lines
 
 

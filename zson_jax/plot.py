@@ -146,7 +146,9 @@ def draw(entries: list[dict], opts: dict, out: Path) -> Path:
             ax = axes[pi]
             if key.startswith("eval_"):
                 metric = key[5:]
-                styles = {"unseen": "-", "seen": ":"}
+                # line style by group, marker by scene set: a run that evaluates on both shows four lines apart
+                styles = {("eval", "unseen"): ("-", "o"), ("eval", "seen"): (":", "o"),
+                          ("eval_val", "unseen"): ("--", "s"), ("eval_val", "seen"): ("-.", "s")}
                 for where in ("eval", "eval_val"):
                     for group in ("unseen", "seen"):
                         series = [eval_series(rows, x).get((where, group, metric)) for _, rows in e["seeds"]]
@@ -154,7 +156,8 @@ def draw(entries: list[dict], opts: dict, out: Path) -> Path:
                         if not series:
                             continue
                         tag = f"{e['label']} {group}" + (" (val)" if where == "eval_val" else "")
-                        _plot(ax, series, band, colour, tag, styles[group], marker="o", smooth=1)
+                        style, marker = styles[where, group]
+                        _plot(ax, series, band, colour, tag, style, marker=marker, smooth=1)
                 continue
             keys = (key, "value_loss") if key == "loss" else (key,)
             for k, style in zip(keys, ("-", "--")):
