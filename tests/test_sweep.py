@@ -43,9 +43,10 @@ def test_sigkilled_2x2_sweep_resumes_to_the_uninterrupted_files_and_equals_runs_
 @pytest.mark.heavy(55)
 def test_ablation_sweep_runs_two_programs_of_four_members(tmp_path):
     out = tmp_path / "abl"
-    args = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "eval_episodes_per_room=1",
-            "matmul_dtype=float32", "self_attention=true,false", "partial_reward=true,false", "seed=0,1",
-            f"out_dir={out}"]
+    # TINY's static settings: the self-attention program is the 2 x 2 sweep's (four members, the same shapes),
+    # compiled once between the two tests through the suite's compilation cache
+    args = [*(a for a in TINY if not a.startswith("checkpoint_every=")), "self_attention=true,false",
+            "partial_reward=true,false", "seed=0,1", f"out_dir={out}"]
     r = call("zson_jax.sweep", *args, "total_episodes=8")
     assert r.returncode == 0, r.stderr[-3000:]
     lines = {p: len((p / "metrics.jsonl").read_text().splitlines()) for p in out.iterdir() if p.is_dir()}
