@@ -35,12 +35,16 @@ def count(params):
     return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
 
 
-def init_params(name, n, ctx=None, obs=None):
+def init_params(name, n, ctx=None, obs=None, shapes_only=False):
+    """The model and its initial parameters; with shapes_only, their shapes alone (jax.eval_shape: nothing
+    compiled or run, which is all a count needs)."""
     spec = models.get(name)
     net = spec.build(models.ModelOptions(num_rows=n))
-    obs = jnp.zeros((2, n, 5)) if obs is None else obs
+    obs = np.zeros((2, n, 5), np.float32) if obs is None else obs
     B = jax.tree.leaves(obs)[0].shape[0]
-    return net, net.init(jax.random.PRNGKey(0), spec.initial_carry(B), obs, jnp.zeros((B, NUM_ACTIONS)), ctx or {})
+    init = jax.eval_shape if shapes_only else (lambda f, *a: f(*a))
+    return net, init(net.init, jax.random.PRNGKey(0), spec.initial_carry(B), obs,
+                     np.zeros((B, NUM_ACTIONS), np.float32), ctx or {})
 
 
 @pytest.mark.parametrize("n", [97, 93])
@@ -48,7 +52,7 @@ def test_ssnet_parameter_count_matches_release(n):
     # SelfAttention_test as released, less its unused modules (embed_action and action_predict_linear are
     # never called in forward): Q, K, V Linear(5, 5, no bias), LSTMCell(5n + 6, 512), actor, critic.
     released = 3 * 25 + torch_lstm(5 * n + 6) + HEADS
-    _, params = init_params("ssnet", n)
+    _, params = init_params("ssnet", n, shapes_only=True)
     assert count(params) == released - ONE_BIAS
 
 
@@ -58,9 +62,10 @@ def test_zs_baseline_parameter_count_matches_release_with_the_stated_substitutio
     released = (512 * 64 + 64) + (300 * 64 + 64) + (6 * 10 + 10) + (138 * 64 + 64) + torch_lstm(3136) + HEADS
     # The substitution: the 512 ResNet channels become a learned class embedding (tokens x 64) plus depth.
     substituted = released - (512 * 64 + 64) + viewgrid.NUM_TOKENS * 64 + (65 * 64 + 64)
-    ctx = {"target_glove": jnp.zeros((22, 300))}
-    obs = {"token": jnp.zeros((2, 49), jnp.int32), "depth": jnp.zeros((2, 49)), "target": jnp.zeros(2, jnp.int32)}
-    _, params = init_params("zs_baseline", 93, ctx, obs)
+    ctx = {"target_glove": np.zeros((22, 300), np.float32)}
+    obs = {"token": np.zeros((2, 49), np.int32), "depth": np.zeros((2, 49), np.float32),
+           "target": np.zeros(2, np.int32)}
+    _, params = init_params("zs_baseline", 93, ctx, obs, shapes_only=True)
     assert count(params) == substituted - ONE_BIAS
 
 
@@ -72,8 +77,8 @@ def test_mjolnir_parameter_count_matches_release(split):
     # LSTMCell(10 + 5n + 512, 512), actor, critic, W0, W1 (d x d), W2 (d x 5), W3 (10 x 1), final_mapping
     # Linear(n, 512); all_glove is a Parameter with requires_grad False, action_predict_linear is unused.
     released = n * n + 70 + torch_lstm(10 + 5 * n + 512) + HEADS + 2 * d * d + d * 5 + 10 + (n * 512 + 512)
-    ctx = {"adj": jnp.eye(n), "node_glove": jnp.zeros((n, 300))}
-    _, params = init_params("mjolnir", n, ctx)
+    ctx = {"adj": np.eye(n, dtype=np.float32), "node_glove": np.zeros((n, 300), np.float32)}
+    _, params = init_params("mjolnir", n, ctx, shapes_only=True)
     assert count(params) == released - ONE_BIAS
 
 
