@@ -105,10 +105,11 @@ def small(bank):
 @pytest.fixture(scope="module")
 def small_update(small):
     """The small config's jitted update and a runner at its start: one compile for the tests that take them (the
-    hyperparameters are traced, so other values reuse it)."""
+    hyperparameters are traced, so other values reuse it). The init jitted: the command-line tests' program (the
+    suite's compilation cache), where an eager init compiles some hundred small programs."""
     static, ep = small
     init, update, _, _, _ = Lr.make_train(static)
-    return jax.jit(update), init(jax.random.PRNGKey(0), Lr.HParams.make(), ep), ep
+    return jax.jit(update), jax.jit(init)(jax.random.PRNGKey(0), Lr.HParams.make(), ep), ep
 
 
 def test_update_shapes_and_finite(small_update):

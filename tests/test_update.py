@@ -28,7 +28,7 @@ def setup(bank):
     init, update, _, _, model = Lr.make_train(static)
     hp = Lr.HParams.make(lr=1e-3, entropy_coef=EC, value_coef=VC, gamma=GAMMA, gae_tau=TAU)
     update = jax.jit(update)
-    r = init(jax.random.PRNGKey(4), hp, ep)
+    r = jax.jit(init)(jax.random.PRNGKey(4), hp, ep)  # one program, where an eager init compiles some hundred
     for _ in range(3):  # desynchronise the episodes
         r, _ = update(r, hp, ep)
     return static, ep, model, hp, update, r
