@@ -3,8 +3,8 @@ learning curves of training runs on shared axes, one legend entry per run.
 
 Panels: the training success rate, episode length and reward per step, the losses, the policy's entropy (all
 from metrics.jsonl, a point per logged chunk, smoothed over `smooth` points), and the evaluations made during
-training (eval_every; SR and SPL per class group, on the test scenes or, for eval_scenes=val, the validation
-scenes). A sweep directory (one with sweep.json) stands for its members; members that differ only in seed are
+training (eval_every; SR and SPL per class group, on the test scenes, round markers, or, for eval_scenes=val,
+the validation scenes, square markers and dashed; unseen solid or dashed, seen dotted or dash-dotted). A sweep directory (one with sweep.json) stands for its members; members that differ only in seed are
 drawn as their mean with the range over seeds shaded (`seeds=band`, the default) or one line per seed
 (`seeds=lines`).
 """
