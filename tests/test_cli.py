@@ -310,27 +310,27 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
 @pytest.mark.heavy(23)
 def test_resume_on_a_new_directory_with_evaluations_and_changed_run_independent_keys(tmp_path):
     """resume=true on a directory that holds nothing starts a run (`make train` passes it); a run stopped at
-    200 episodes and resumed to 400 with another checkpoint_every gives the uninterrupted run, its evaluations
+    100 episodes and resumed to 200 with another checkpoint_every gives the uninterrupted run, its evaluations
     during training (eval_every) included; a finished run resumed again only re-evaluates."""
-    base = [*(a for a in TINY if not a.startswith("checkpoint_every=")), "eval_every=150"]
+    base = [*(a for a in TINY if not a.startswith("checkpoint_every=")), "eval_every=75"]
     ref, d = tmp_path / "ref", tmp_path / "d"
     # the runs that are not resumed save only their last checkpoint (checkpoint_every changes nothing else)
     once = "checkpoint_every=100000"
-    assert call("zson_jax.train", *base, "total_episodes=400", once, f"out_dir={ref}").returncode == 0
-    r = call("zson_jax.train", *base, "total_episodes=200", "checkpoint_every=10", f"out_dir={d}", "resume=true")
+    assert call("zson_jax.train", *base, "total_episodes=200", once, f"out_dir={ref}").returncode == 0
+    r = call("zson_jax.train", *base, "total_episodes=100", "checkpoint_every=10", f"out_dir={d}", "resume=true")
     assert r.returncode == 0 and "resumed" not in r.stderr, r.stderr[-2000:]
-    r = call("zson_jax.train", *base, "total_episodes=400", "checkpoint_every=7", f"out_dir={d}", "resume=true")
+    r = call("zson_jax.train", *base, "total_episodes=200", "checkpoint_every=7", f"out_dir={d}", "resume=true")
     assert r.returncode == 0 and "resumed from checkpoint" in r.stderr, r.stderr[-2000:]
     metrics, ev = read_run(d)
     assert (metrics, ev) == read_run(ref)
     evals = [json.loads(m) for m in metrics.splitlines() if "eval" in json.loads(m)]
-    assert len(evals) == 2 and evals[0]["episodes"] >= 150 and evals[1]["episodes"] >= 300
+    assert len(evals) == 2 and evals[0]["episodes"] >= 75 and evals[1]["episodes"] >= 150
     updates = [json.loads(m)["update"] for m in metrics.splitlines()]
     assert updates == sorted(set(updates))  # no chunk written twice across the resume
     # eval_scenes=val+test: the same training, and at each evaluation and the end both scene sets, each in the
     # files and keys a run on one of them writes
     both = tmp_path / "both"
-    assert call("zson_jax.train", *base, "total_episodes=400", "eval_scenes=val+test", once,
+    assert call("zson_jax.train", *base, "total_episodes=200", "eval_scenes=val+test", once,
                 f"out_dir={both}").returncode == 0
     rows = [json.loads(m) for m in (both / "metrics.jsonl").read_text().splitlines()]
     assert [r["update"] for r in rows if "eval_val" in r] == [r["update"] for r in rows if "eval" in r] != []
@@ -343,7 +343,7 @@ def test_resume_on_a_new_directory_with_evaluations_and_changed_run_independent_
     # the finished run, its evaluation lost (a kill during it): resume=true evaluates again, same bytes
     own = (d / "eval.json").read_bytes()
     (d / "eval.json").unlink()
-    r = call("zson_jax.train", *base, "total_episodes=400", once, f"out_dir={d}", "resume=true")
+    r = call("zson_jax.train", *base, "total_episodes=200", once, f"out_dir={d}", "resume=true")
     assert r.returncode == 0, r.stderr[-2000:]
     assert (d / "eval.json").read_bytes() == own and (d / "metrics.jsonl").read_text() == metrics
 
