@@ -284,6 +284,8 @@ def recipe_tables(res: Path) -> list[str]:
             if "val" not in eval_scene_sets(mcfg.get("eval_scenes", "test")):
                 continue  # a run that evaluated on the test scenes, with a val evaluation after it (curve_tables)
             rows = [json.loads(ln) for ln in f.read_text().splitlines()]
+            if not rows:
+                continue  # a member stopped before its first chunk
             evals = [(r["episodes"], r["eval_val"]) for r in rows if "eval_val" in r]
             end = d / m["dir"] / "eval_scenes=val.json"
             if end.exists():  # the evaluation at the end of training
