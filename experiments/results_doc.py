@@ -299,7 +299,11 @@ def recipe_tables(res: Path) -> list[str]:
             key = ", ".join(f"{k}={v}" for k, v in m["settings"].items() if k != "seed") or "(one setting)"
             groups.setdefault(key, []).append((m["settings"].get("seed"), evals, secs, end.exists()))
         if not groups:
-            if reached:
+            if reached and (d / "NOTES.md").exists():  # what its author recorded so far, with its command
+                lines += [f"## Recipe study {d.name} (no evaluation during training yet)", "",
+                          f"`{listing['command']}`", "", f"The records reach {min(reached):,}-{max(reached):,} "
+                          f"episodes per member.", "", (d / "NOTES.md").read_text().strip(), ""]
+            elif reached:
                 without.append(d.name)
             continue
         cfg = from_saved(json.loads((d / listing["members"][0]["dir"] / "config.json").read_text()))
