@@ -381,6 +381,7 @@ def test_bench_prints_one_json_line():
         assert k in out and out[k] >= 0, k
     assert out["num_envs"] == 4 and out["flops_per_step"] > 1e6  # an LSTM 512 forward alone is ~4 MFLOP
     assert out["eval_episodes"] == 16 and out["eval_episodes_per_s"] > 0  # 2 per room type and group
+    assert 1 <= out["eval_steps"] <= 200  # the loop's steps: the list's longest episode
     assert out["observe"] == "kernel"  # auto takes the kernel here (a compiler is installed)
     assert_user_error(call("zson_jax.bench", "num_envs=x"), "expected a value of type int")
 

@@ -100,6 +100,14 @@ def test_evaluator_loop_stops_ended_episodes_and_caps_steps(world, monkeypatch):
     np.testing.assert_array_equal(length, 3)
     np.testing.assert_array_equal(success, visible)
     assert 0 < visible.sum() < len(visible)
+    # the loop stops once every episode has ended: the trace holds the three steps and nothing after them
+    # (a loop run on to the 200-step cap would record the policy's left turns there)
+    s2, n2, tr = EV.evaluate({}, "done_at_3", ModelOptions(num_rows=cfg.num_rows), cfg, p, ep, seed=0, trace=True)
+    np.testing.assert_array_equal(s2, success)
+    np.testing.assert_array_equal(n2, length)
+    np.testing.assert_array_equal(tr["action"][:3], np.array([LEFT, LEFT, DONE])[:, None].repeat(len(ep["L"]), 1))
+    np.testing.assert_array_equal(tr["pose"][1:3], np.stack([nxt[start, LEFT], pose]))
+    assert tr["action"].shape == (200, len(ep["L"])) and not tr["action"][3:].any() and not tr["pose"][3:].any()
     # Done at step 150 only: episodes capped at 100 stay ended (a Done at their frozen pose must not count);
     # living-room episodes end at 150, successful where the target is visible after 149 left turns.
     monkeypatch.setitem(models.MODELS, "done_at_150", scripted_spec("done_at_150", (150,)))

@@ -8,8 +8,9 @@ flops_per_step: counted from the layer sizes (the spec's `flops`), 3 + 2 / rollo
 mfu: against the float32 matrix product measured in the same run (the issue's definition); mfu_bf16 against
 the bfloat16 one (float32 accumulation), the roof of the AMX units that matmul_dtype=bfloat16 uses.
 eval_episodes_per_s: the evaluator (sampled actions, up to 100 / 200 steps) on the test episode list of
-`eval_episodes_per_room` per room type and group. Compilation and a warm-up call are timed apart from the
-rates.
+`eval_episodes_per_room` per room type and group, with the freshly initialised policy; its loop ends with the
+list's longest episode, eval_steps steps (a trained policy's lists mostly run to the 200-step cap, so they are
+slower per episode). Compilation and a warm-up call are timed apart from the rates.
 """
 
 from __future__ import annotations
@@ -108,6 +109,7 @@ def main(argv) -> int:
     eval_compiled = evaluator.lower(runner.params, ep, episodes, jax.random.key(0)).compile()
     eval_compile = time.perf_counter() - t0
     eval_dt = best_time(eval_compiled, runner.params, ep, episodes, jax.random.key(0), repeats=cfg.repeats)
+    eval_steps = int(jnp.max(eval_compiled(runner.params, ep, episodes, jax.random.key(0))[1]))
     gf = matmul_gflops(cfg.matmul_size, cfg.repeats)
     gf16 = matmul_gflops(cfg.matmul_size, cfg.repeats, jnp.bfloat16)
     train_sps = steps / train_dt
@@ -120,7 +122,7 @@ def main(argv) -> int:
            "train_compile_s": round(train_compile, 2),
            "eval_episodes": int(episodes["scene"].shape[0]),
            "eval_episodes_per_s": round(int(episodes["scene"].shape[0]) / eval_dt, 1),
-           "eval_compile_s": round(eval_compile, 2),
+           "eval_steps": eval_steps, "eval_compile_s": round(eval_compile, 2),
            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
            "flops_per_step": round(flops_per_step), "matmul_gflops": round(gf, 1),
            "matmul_bf16_gflops": round(gf16, 1),

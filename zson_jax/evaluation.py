@@ -136,7 +136,20 @@ def make_evaluator(model: str, opts: models.ModelOptions, env_cfg: E.EnvConfig, 
 
         init = (state, spec.initial_carry(n), jnp.zeros((n, NUM_ACTIONS)), jnp.ones(n, bool), jnp.zeros(n, bool),
                 jnp.zeros(n, jnp.int32), key)
-        (_, _, _, _, success, length, _), steps = jax.lax.scan(body, init, None, length=T)
+        # The steps are those of a T-step scan, stopped once every episode has ended: the same key splits and
+        # actions, so the same results, without the steps after the last episode (most of T for short lists).
+        # The trace's entries past an episode's length stay zero (its readers stop at the length).
+        rec = jax.eval_shape(lambda c: body(c, None)[1], init) if trace else None
+        steps0 = jax.tree.map(lambda s: jnp.zeros((T, *s.shape), s.dtype), rec)
+
+        def advance(c):
+            t, inner, steps = c
+            inner, step = body(inner, None)
+            steps = jax.tree.map(lambda b, x: jax.lax.dynamic_update_index_in_dim(b, x, t, 0), steps, step)
+            return t + 1, inner, steps
+
+        _, (_, _, _, _, success, length, _), steps = jax.lax.while_loop(
+            lambda c: (c[0] < T) & c[1][3].any(), advance, (jnp.zeros((), jnp.int32), init, steps0))
         return (success, length, steps) if trace else (success, length)
 
     return jax.jit(run)
