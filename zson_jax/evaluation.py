@@ -101,8 +101,8 @@ def make_evaluator(model: str, opts: models.ModelOptions, env_cfg: E.EnvConfig, 
                    actions: str = "sampled"):
     """A jitted function (params, env_params, episodes, key) -> per-episode success and length, built (and
     compiled, per shape) once per model, options and environment config. `trace`: also each step's pose
-    (before the action), action and reward, (T, n) each (the same episodes and actions: python -m
-    zson_jax.visualize draws them). `actions`: sampled from the policy, or greedy (its most probable action;
+    (before the action), action and reward, (T, n) each, zero past an episode's length (the same episodes and
+    actions: python -m zson_jax.visualize draws them). `actions`: sampled from the policy, or greedy (its most probable action;
     the key then plays no part)."""
     if actions not in ACTION_CHOICES:
         raise ValueError(f"actions={actions!r}: expected one of {', '.join(ACTION_CHOICES)}")
@@ -148,8 +148,12 @@ def make_evaluator(model: str, opts: models.ModelOptions, env_cfg: E.EnvConfig, 
             steps = jax.tree.map(lambda b, x: jax.lax.dynamic_update_index_in_dim(b, x, t, 0), steps, step)
             return t + 1, inner, steps
 
+        def running(c):
+            t, (_, _, _, active, _, _, _), _ = c
+            return (t < T) & active.any()
+
         _, (_, _, _, _, success, length, _), steps = jax.lax.while_loop(
-            lambda c: (c[0] < T) & c[1][3].any(), advance, (jnp.zeros((), jnp.int32), init, steps0))
+            running, advance, (jnp.zeros((), jnp.int32), init, steps0))
         return (success, length, steps) if trace else (success, length)
 
     return jax.jit(run)
