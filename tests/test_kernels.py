@@ -168,6 +168,14 @@ def test_build_is_cached_by_source(tmp_path, monkeypatch):
     src.write_text('extern "C" int zson_probe() { return 2; }\n')
     lib2 = kernels._build(src)
     assert builds() == 2 and lib2 != lib and ctypes.CDLL(str(lib2)).zson_probe() == 2  # an edit rebuilds
+    # several sources in one call, compiled side by side: a failed one is its own error, the others built
+    bad = tmp_path / "bad.cc"
+    bad.write_text("not C++\n")
+    src.write_text('extern "C" int zson_probe() { return 3; }\n')
+    lib3, err = kernels._build_many([(src, ()), (bad, ())])
+    assert builds() == 4 and ctypes.CDLL(str(lib3)).zson_probe() == 3
+    assert isinstance(err, RuntimeError) and "failed on bad.cc" in str(err)
+    assert sorted(p.suffix for p in (tmp_path / "cache").iterdir()) == [".lock", ".so", ".so", ".so"]  # no tmp left
 
 
 def test_kernel_with_one_side_unbatched_and_refusing_batched_tables(params):
@@ -226,6 +234,10 @@ def test_attention_kernel_matches_xla_forward_and_backward(params, bank):
         # observations' sharp weights amplify to a few 1e-5 of the largest gradient
         for a, b in zip(outs[1], outs[0]):
             chex.assert_trees_all_close(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
+    # the kernel is built for widths 5 and 8: d = 3 above ran padded to 8 (zeros in front), 5 and 8 as they are
+    assert [kernels._pad_width(jnp.zeros((1, d))) for d in (1, 3, 5, 7, 8)] == [7, 5, 0, 1, 0]
+    with pytest.raises(ValueError, match="feature size 9 outside 1..8"):
+        attend_kernel(jnp.ones((2, 3, 9)), jnp.ones((3, 9, 9)))
 
 
 def test_attention_kernel_weights_only_backward_matches_xla(params, bank):

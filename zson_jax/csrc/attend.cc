@@ -31,7 +31,7 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-constexpr int64_t kMaxD = 8;  // feature size the kernel takes (SSNet: 5)
+constexpr int64_t kMaxD = 8;  // the widest feature size the kernel takes (SSNet: 5)
 constexpr int kLanes = 16;    // rows or keys per block: one AVX-512 vector of float32
 
 // exp(x) for x <= 0 and NaN (the softmax's shifted scores): Cephes' range reduction and polynomial, written
@@ -421,19 +421,12 @@ void ProjectBack(const float* w, Scratch& sc, float* dx, float* dw, const Shape&
       }
 }
 
-// f.template operator()<D>() for the run-time d (1..kMaxD): each size its own unrolled instance.
+// f.template operator()<D>() for the run-time d: two unrolled instances, SSNet's 5 and 8 (kernels.py pads every
+// other width up to 8), as each instance costs the build about as much as the rest of the file.
 template <typename F>
 void WithD(int64_t d, F f) {
-  switch (d) {
-    case 1: return f(std::integral_constant<int, 1>());
-    case 2: return f(std::integral_constant<int, 2>());
-    case 3: return f(std::integral_constant<int, 3>());
-    case 4: return f(std::integral_constant<int, 4>());
-    case 5: return f(std::integral_constant<int, 5>());  // SSNet
-    case 6: return f(std::integral_constant<int, 6>());
-    case 7: return f(std::integral_constant<int, 7>());
-    default: return f(std::integral_constant<int, 8>());
-  }
+  if (d == 5) return f(std::integral_constant<int, 5>());  // SSNet
+  return f(std::integral_constant<int, 8>());
 }
 
 // Environments shared out in chunks through an atomic counter, as in observe.cc: the caller works too and
@@ -471,8 +464,8 @@ ffi::Error ShapeOf(const ffi::Buffer<ffi::F32>& x, Shape* sh) {
   if (dims.size() < 2) return ffi::Error::InvalidArgument("attend: operands must be (..., n, d)");
   sh->n = dims[dims.size() - 2];
   sh->d = dims[dims.size() - 1];
-  if (sh->d < 1 || sh->d > kMaxD || sh->n < 1)
-    return ffi::Error::InvalidArgument("attend: the kernel takes 1 <= d <= 8 and n >= 1");
+  if ((sh->d != 5 && sh->d != kMaxD) || sh->n < 1)
+    return ffi::Error::InvalidArgument("attend: the kernel takes d = 5 or 8 (kernels.py pads the others) and n >= 1");
   sh->B = x.element_count() / (sh->n * sh->d);
   sh->np = (sh->n + kLanes - 1) / kLanes * kLanes;
   return ffi::Error::Success();
