@@ -108,8 +108,9 @@ def main(argv) -> int:
     t0 = time.perf_counter()
     eval_compiled = evaluator.lower(runner.params, ep, episodes, jax.random.key(0)).compile()
     eval_compile = time.perf_counter() - t0
-    eval_dt = best_time(eval_compiled, runner.params, ep, episodes, jax.random.key(0), repeats=cfg.repeats)
-    eval_steps = int(jnp.max(eval_compiled(runner.params, ep, episodes, jax.random.key(0))[1]))
+    eval_dt, (_, lengths, *_) = best_time(eval_compiled, runner.params, ep, episodes, jax.random.key(0),
+                                          repeats=cfg.repeats, with_output=True)
+    eval_steps = int(jnp.max(lengths))
     gf = matmul_gflops(cfg.matmul_size, cfg.repeats)
     gf16 = matmul_gflops(cfg.matmul_size, cfg.repeats, jnp.bfloat16)
     train_sps = steps / train_dt

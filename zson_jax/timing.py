@@ -11,15 +11,16 @@ import jax
 import jax.numpy as jnp
 
 
-def best_time(compiled, *args, repeats=3) -> float:
-    """The fastest of `repeats` calls after a warm-up call, in seconds."""
-    jax.block_until_ready(compiled(*args))
+def best_time(compiled, *args, repeats=3, with_output=False):
+    """The fastest of `repeats` calls after a warm-up call, in seconds; with_output: (that, the warm-up call's
+    output), for a caller that also reads what the call returns."""
+    out = jax.block_until_ready(compiled(*args))
     best = float("inf")
     for _ in range(repeats):
         t = time.perf_counter()
         jax.block_until_ready(compiled(*args))
         best = min(best, time.perf_counter() - t)
-    return best
+    return (best, out) if with_output else best
 
 
 def timed(fn, *args, repeats=3):
