@@ -176,6 +176,14 @@ def test_build_is_cached_by_source(tmp_path, monkeypatch):
     assert builds() == 4 and ctypes.CDLL(str(lib3)).zson_probe() == 3
     assert isinstance(err, RuntimeError) and "failed on bad.cc" in str(err)
     assert sorted(p.suffix for p in (tmp_path / "cache").iterdir()) == [".lock", ".so", ".so", ".so"]  # no tmp left
+    # a "compiler" that cannot be started: the error, and still no temporary file left
+    junk = tmp_path / "junk-c++"
+    junk.write_bytes(b"\x7fELF\x00")
+    junk.chmod(0o755)
+    monkeypatch.setenv("CXX", str(junk))
+    with pytest.raises(OSError):
+        kernels._build_many([(bad, ())])
+    assert sorted(p.suffix for p in (tmp_path / "cache").iterdir()) == [".lock", ".so", ".so", ".so"]
 
 
 def test_kernel_with_one_side_unbatched_and_refusing_batched_tables(params):

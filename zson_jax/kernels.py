@@ -70,8 +70,12 @@ def _build_many(sources: list[tuple[Path, tuple[str, ...]]]) -> list[Path | Runt
                 fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)  # built beside, then renamed: no torn file
                 os.close(fd)
                 cmd = [cxx, *flags, f"-I{jax.ffi.include_dir()}", str(src), "-o", tmp]
-                started.append((i, tmp, subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                                         text=True)))
+                try:
+                    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                except OSError:
+                    os.unlink(tmp)  # the compiler would not start: no library file left half made
+                    raise
+                started.append((i, tmp, proc))
             for i, tmp, proc in started:
                 _, err = proc.communicate()
                 if proc.returncode != 0:
