@@ -162,11 +162,11 @@ def test_build_is_cached_by_source(tmp_path, monkeypatch):
     builds = lambda: len(log.read_text().splitlines()) if log.exists() else 0  # noqa: E731
     src = tmp_path / "k.cc"
     src.write_text('extern "C" int zson_probe() { return 1; }\n')
-    lib = kernels._build(src)
+    [lib] = kernels._build_many([(src, ())])
     assert builds() == 1 and ctypes.CDLL(str(lib)).zson_probe() == 1
-    assert kernels._build(src) == lib and builds() == 1  # the second call finds it and compiles nothing
+    assert kernels._build_many([(src, ())]) == [lib] and builds() == 1  # the second call finds it and compiles nothing
     src.write_text('extern "C" int zson_probe() { return 2; }\n')
-    lib2 = kernels._build(src)
+    [lib2] = kernels._build_many([(src, ())])
     assert builds() == 2 and lib2 != lib and ctypes.CDLL(str(lib2)).zson_probe() == 2  # an edit rebuilds
     # several sources in one call, compiled side by side: a failed one is its own error, the others built
     bad = tmp_path / "bad.cc"

@@ -93,13 +93,6 @@ def _build_many(sources: list[tuple[Path, tuple[str, ...]]]) -> list[Path | Runt
     return out
 
 
-def _build(src: Path, extra: tuple[str, ...] = ()) -> Path:
-    lib = _build_many([(src, extra)])[0]
-    if isinstance(lib, RuntimeError):
-        raise lib
-    return lib
-
-
 @lru_cache(maxsize=None)
 def _libraries() -> dict[str, Path | RuntimeError]:
     """Both kernels' libraries, built together at the first use of either: a run that takes one takes the other
