@@ -89,13 +89,15 @@ def side_by_side(res: Path) -> list[str]:
 
 
 def seed_tables(runs) -> list[str]:
-    """One table per group of records whose configs differ only in seed (and out_dir): L>=1 SR / SPL per
-    seed, then the mean and the sample standard deviation."""
+    """One table per group of records whose configs differ only in seed (and out_dir), made on one CPU class:
+    L>=1 SR / SPL per seed, then the mean and the sample standard deviation."""
     groups: dict[str, list] = {}
     for d in runs:
         cfg = from_saved(json.loads((d / "config.json").read_text()))
+        # another kernel or another CPU class (bfloat16 products differ in the last bits) is another group
+        cpu = json.loads((d / "versions.json").read_text()).get("cpu") if (d / "versions.json").exists() else None
         key = json.dumps({k: v for k, v in cfg.items() if k not in ("seed", "out_dir", "resume", "observe")},
-                         sort_keys=True) + str(EARLIER_KERNEL.get(d.name, ""))  # same config, another kernel
+                         sort_keys=True) + str(EARLIER_KERNEL.get(d.name, "")) + json.dumps(cpu, sort_keys=True)
         groups.setdefault(key, []).append((cfg["seed"], d))
     lines = []
     for members in groups.values():
