@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from zson_jax.errors import UserError, cli
+
 
 def binomial_pmf(n: int, p: float) -> np.ndarray:
     k = np.arange(n + 1)
@@ -43,11 +45,36 @@ def curves(study: Path):
                 yield seed_dir.name, scenes, [p["SR"] for p in pts], pts[-1]["episodes"]
 
 
+def number(kv: dict, key: str, kind, default, ok) -> float | int:
+    try:
+        value = kind(kv.get(key, default))
+    except ValueError:
+        raise UserError(f"{key}={kv[key]!r}: expected a value of type {kind.__name__}") from None
+    if not ok(value):
+        raise UserError(f"{key}={value}: out of range")
+    return value
+
+
+@cli
 def main(argv: list[str]) -> int:
-    kv = dict(a.split("=", 1) for a in argv if "=" in a and not Path(a).exists())
-    dirs = [Path(a) for a in argv if Path(a).exists()]
+    dirs = [Path(a) for a in argv if Path(a).is_dir()]
+    kv = {}
+    for a in argv:
+        if Path(a).is_dir():
+            continue
+        key, eq, value = a.partition("=")
+        if not eq or key not in ("rate", "evaluations", "episodes"):
+            raise UserError(f"{a!r}: neither a study directory nor rate=, evaluations= or episodes=")
+        kv[key] = value
+    if dirs and kv:
+        raise UserError("pass study directories or rate= / evaluations= / episodes=, not both")
+    for d in dirs:
+        if not any(d.glob("seed=*/metrics.jsonl")):
+            raise UserError(f"{d}: no seed=*/metrics.jsonl (a recorded study's directory)")
     if not dirs:
-        rate, k, n = float(kv.get("rate", 0.2)), int(kv.get("evaluations", 18)), int(kv.get("episodes", 1000))
+        rate = number(kv, "rate", float, 0.2, lambda v: 0 < v < 1)
+        k = number(kv, "evaluations", int, 18, lambda v: v >= 1)
+        n = number(kv, "episodes", int, 1000, lambda v: v >= 1)
         p = pass_probability(rate, k, n)
         print(f"a flat curve at {100 * rate:.1f}% SR, {k} evaluations of {n} episodes: the 90% rule holds with "
               f"probability {p:.3f} for one seed, {p ** 3:.3f} for three")
@@ -57,9 +84,10 @@ def main(argv: list[str]) -> int:
     for d in dirs:
         for seed, scenes, sr, n in curves(d):
             half = float(np.mean(sr[len(sr) // 2:]))
-            p = pass_probability(half / 100, len(sr), n)
-            print(f"| {d.name} | {seed} | {scenes} | {len(sr)} | {sr[-1]:.1f} | {max(sr):.1f} | "
-                  f"{sr[-1] / max(sr):.2f} | {half:.1f} | {p:.2f} |")
+            ratio = f"{sr[-1] / max(sr):.2f}" if max(sr) > 0 else "-"
+            p = f"{pass_probability(half / 100, len(sr), n):.2f}" if 0 < half < 100 else "-"
+            print(f"| {d.name} | {seed} | {scenes} | {len(sr)} | {sr[-1]:.1f} | {max(sr):.1f} | {ratio} | "
+                  f"{half:.1f} | {p} |")
     return 0
 
 
