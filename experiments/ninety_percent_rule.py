@@ -8,6 +8,7 @@ Quoted in experiments/results/RECIPE_SUMMARY.md."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from zson_jax.config import key_values
 from zson_jax.errors import UserError, cli
 
 
@@ -45,36 +47,41 @@ def curves(study: Path):
                 yield seed_dir.name, scenes, [p["SR"] for p in pts], pts[-1]["episodes"]
 
 
-def number(kv: dict, key: str, kind, default, ok) -> float | int:
-    try:
-        value = kind(kv.get(key, default))
-    except ValueError:
-        raise UserError(f"{key}={kv[key]!r}: expected a value of type {kind.__name__}") from None
-    if not ok(value):
-        raise UserError(f"{key}={value}: out of range")
-    return value
+@dataclasses.dataclass
+class FlatCurve:
+    rate: float = 0.2  # the curve's true SR, between 0 and 1
+    evaluations: int = 18  # evaluations during training
+    episodes: int = 1000  # episodes per evaluation
+
+
+def flat_curve(argv: list[str]) -> FlatCurve:
+    """`rate= evaluations= episodes=` -> FlatCurve, through the project's key=value checks (unknown keys, --help)."""
+    values = {}
+    for key, text in key_values(FlatCurve, argv):
+        kind = type(getattr(FlatCurve, key))
+        try:
+            values[key] = kind(text)
+        except ValueError:
+            raise UserError(f"{key}={text!r}: expected a value of type {kind.__name__}") from None
+    c = FlatCurve(**values)
+    if not (0 < c.rate < 1 and c.evaluations >= 1 and c.episodes >= 1):
+        raise UserError(f"rate={c.rate} evaluations={c.evaluations} episodes={c.episodes}: out of range (0 < rate "
+                        f"< 1, the counts at least 1)")
+    return c
 
 
 @cli
 def main(argv: list[str]) -> int:
     dirs = [Path(a) for a in argv if Path(a).is_dir()]
-    kv = {}
-    for a in argv:
-        if Path(a).is_dir():
-            continue
-        key, eq, value = a.partition("=")
-        if not eq or key not in ("rate", "evaluations", "episodes"):
-            raise UserError(f"{a!r}: neither a study directory nor rate=, evaluations= or episodes=")
-        kv[key] = value
-    if dirs and kv:
+    rest = [a for a in argv if not Path(a).is_dir()]
+    if dirs and rest:
         raise UserError("pass study directories or rate= / evaluations= / episodes=, not both")
     for d in dirs:
         if not any(d.glob("seed=*/metrics.jsonl")):
             raise UserError(f"{d}: no seed=*/metrics.jsonl (a recorded study's directory)")
     if not dirs:
-        rate = number(kv, "rate", float, 0.2, lambda v: 0 < v < 1)
-        k = number(kv, "evaluations", int, 18, lambda v: v >= 1)
-        n = number(kv, "episodes", int, 1000, lambda v: v >= 1)
+        c = flat_curve(rest)
+        rate, k, n = c.rate, c.evaluations, c.episodes
         p = pass_probability(rate, k, n)
         print(f"a flat curve at {100 * rate:.1f}% SR, {k} evaluations of {n} episodes: the 90% rule holds with "
               f"probability {p:.3f} for one seed, {p ** 3:.3f} for three")

@@ -95,7 +95,8 @@ def seed_tables(runs) -> list[str]:
     for d in runs:
         cfg = from_saved(json.loads((d / "config.json").read_text()))
         # another kernel or another CPU class (bfloat16 products differ in the last bits) is another group
-        cpu = json.loads((d / "versions.json").read_text()).get("cpu") if (d / "versions.json").exists() else None
+        cpu = (json.loads((d / "versions.json").read_text()).get("cpu", {}).get("features")
+               if (d / "versions.json").exists() else None)  # the class the tests' references go by, not the model
         key = json.dumps({k: v for k, v in cfg.items() if k not in ("seed", "out_dir", "resume", "observe")},
                          sort_keys=True) + str(EARLIER_KERNEL.get(d.name, "")) + json.dumps(cpu, sort_keys=True)
         groups.setdefault(key, []).append((cfg["seed"], d))
