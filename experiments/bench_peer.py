@@ -2,13 +2,14 @@
 `python experiments/bench_peer.py [--sizes 16,64,256,1024] [--seconds 20] [--rounds 2] [--peer-dtypes auto|bf16,f32|f32]
 [--peer FILE]`.
 
-For each size, zson_jax's `python -m zson_jax.bench num_envs=N` (SSNet, 20-step rollouts, bfloat16 LSTM
-product) and the peer `torch_a2c_batched.py N 20 SECONDS DTYPE eager` (../shared/peers: the same SSNet and
-update in plain PyTorch, bfloat16 autocast or float32) run one after the other, `rounds` times, best of each
-kept. The ratio is against the faster of the peer's precisions. `auto` runs the peer in bfloat16 and float32
-where the CPU has bfloat16 units (AMX or AVX-512 BF16), in float32 only elsewhere: without them PyTorch's
-bfloat16 autocast crawls (AMD Zen 3: a 20-second run at 1,024 environments had not ended after 6 minutes), and a
-PyTorch user there would run float32.
+For each size, zson_jax's `python -m zson_jax.bench num_envs=N` (SSNet, 20-step rollouts, the LSTM product in
+training's default precision: bfloat16 where the CPU has bfloat16 units, float32 elsewhere) and the peer
+`torch_a2c_batched.py N 20 SECONDS DTYPE eager` (../shared/peers: the same SSNet and update in plain PyTorch,
+bfloat16 autocast or float32) run one after the other, `rounds` times, best of each kept. The ratio is against
+the faster of the peer's precisions. `auto` runs the peer in bfloat16 and float32 where the CPU has bfloat16
+units (AMX or AVX-512 BF16), in float32 only elsewhere: without them PyTorch's bfloat16 autocast crawls (AMD
+Zen 3: a 20-second run at 1,024 environments had not ended after 6 minutes), and a PyTorch user there would run
+float32.
 PyTorch is installed into a side environment (~/.cache/zson_jax/torch-peer-venv), never the project's.
 Writes the table, with the float32 and bfloat16 matrix-product rates the bench measured in the same run,
 between the markers of docs/performance.md's section "Against the PyTorch peer", and prints it.
@@ -62,12 +63,13 @@ def main():
     py = torch_python()
     version = subprocess.run([py, "-c", "import torch; print(torch.__version__)"], capture_output=True,
                              text=True).stdout.strip()
-    cpu = json.loads(subprocess.run([sys.executable, "-c", "import json; from zson_jax.timing import cpu_info; "
-                                     "print(json.dumps(cpu_info()))"], capture_output=True, text=True).stdout)
+    cpu = json.loads(subprocess.run([sys.executable, "-c", "import json; from zson_jax.timing import BF16_UNITS, "
+                                     "cpu_info; print(json.dumps({**cpu_info(), 'bf16_units': BF16_UNITS}))"],
+                                    capture_output=True, text=True).stdout)
     dtypes = args.peer_dtypes.split(",")
     if args.peer_dtypes == "auto":
-        dtypes = ["bf16", "f32"] if {"amx_bf16", "avx512_bf16"} & set(cpu["features"]) else ["f32"]
-    rows, rates = [], []
+        dtypes = ["bf16", "f32"] if set(cpu["bf16_units"]) & set(cpu["features"]) else ["f32"]
+    rows, rates, ours_dtypes = [], [], set()
     for n in map(int, args.sizes.split(",")):
         best_ours, mfu, mfu32 = 0.0, 0.0, 0.0
         best_peer = {d: 0.0 for d in dtypes}
@@ -76,6 +78,7 @@ def main():
             if o["train_sps"] > best_ours:
                 best_ours, mfu, mfu32 = o["train_sps"], o["mfu_bf16"], o["mfu"]
             rates.append((o["matmul_gflops"], o["matmul_bf16_gflops"]))
+            ours_dtypes.add(o["matmul_dtype"])
             for d in dtypes:
                 best_peer[d] = max(best_peer[d], peer(py, Path(args.peer), n, args.seconds, d)[0])
         top = max(best_peer.values())
@@ -87,7 +90,8 @@ def main():
     b16 = [b for _, b in rates]
     table = [BEGIN, f"Measured {time.strftime('%Y-%m-%d')} on {cpu['model']} ({', '.join(cpu['features'])}) by "
              f"`python experiments/bench_peer.py` (PyTorch "
-             f"{version}, eager; zson_jax bfloat16 LSTM product; best of {args.rounds} alternating rounds; float32 "
+             f"{version}, eager; zson_jax {' and '.join(sorted(ours_dtypes))} LSTM product; best of {args.rounds} "
+             f"alternating rounds; float32 "
              f"product {min(f32):.0f}-{max(f32):.0f} GFLOP/s, bfloat16 {min(b16):.0f}-{max(b16):.0f} GFLOP/s in the "
              f"same run; the ratio is against the faster peer):", "",
              "| num_envs | zson_jax train_sps | " + " | ".join(f"PyTorch peer SPS ({d})" for d in dtypes)

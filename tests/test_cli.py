@@ -17,9 +17,9 @@ import pytest
 from zson_jax.config import from_saved
 from zson_jax.timing import CPU_FEATURES, cpu_info
 
-# lr=7e-4 at a constant rate, no entropy floor: the defaults when the stored references were made
+# lr=7e-4 at a constant rate, no entropy floor, bfloat16 products: the defaults when the stored references were made
 TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=10",
-        "eval_episodes_per_room=2", "lr=7e-4", "lr_final_scale=1", "entropy_floor=0"]
+        "eval_episodes_per_room=2", "lr=7e-4", "lr_final_scale=1", "entropy_floor=0", "matmul_dtype=bfloat16"]
 # the paths the stored references were made with (what a run whose config.json lacks the keys takes)
 XLA_TINY = [*TINY, "attention=xla", "weight_grad=per_step"]
 
@@ -75,7 +75,7 @@ def assert_user_error(r, msg):
     (["attention=kernel", "model=mjolnir"], "attention=kernel is SSNet's self-attention; model=mjolnir"),
     (["model=random"], "model=random has no parameters to train; evaluate it with"),
     (["model=mjolnir", "self_attention=false"], "self_attention=false is SSNet's ablation"),
-    (["matmul_dtype=float16"], "matmul_dtype='float16': must be one of float32, bfloat16"),
+    (["matmul_dtype=float16"], "matmul_dtype='float16': must be one of auto, float32, bfloat16"),
     (["observe=fast"], "observe='fast': must be one of auto, kernel, xla"),
     (["weight_grad=once"], "weight_grad='once': must be one of hoisted, per_step"),
     (["hide_target=1.5"], "hide_target=1.5: a share of the training episodes, from 0 to 1"),
@@ -103,6 +103,30 @@ def test_a_key_given_twice_takes_its_last_value():
     cfg = parse_overrides(TrainConfig, ["preset=quick", "seed=1", "lr=2e-3", "seed=2"])
     assert (cfg.seed, cfg.lr) == (2, 2e-3)
     assert_user_error(call("zson_jax.train", "seed=1", "seed=x"), "seed='x': expected a value of type int")
+
+
+@pytest.mark.parametrize("flags,want", [("fpu avx2 fma amx_bf16 avx512f", "bfloat16"),
+                                        ("avx512_bf16 avx512f avx2", "bfloat16"), ("avx512f avx2 fma", "float32"),
+                                        ("avx2 fma", "float32"), ("", "float32")])
+def test_matmul_dtype_auto_follows_the_cpu_and_a_resumed_run_keeps_its_own(tmp_path, monkeypatch, flags, want):
+    from zson_jax import timing
+    from zson_jax.config import TrainConfig, parse_overrides
+
+    monkeypatch.setattr(timing, "cpu_flags", lambda: flags)
+    assert jax.default_backend() == "cpu"
+    assert parse_overrides(TrainConfig, []).matmul_dtype == want
+    assert parse_overrides(TrainConfig, ["matmul_dtype=bfloat16"]).matmul_dtype == "bfloat16"
+    assert parse_overrides(TrainConfig, ["matmul_dtype=float32"]).matmul_dtype == "float32"
+    other = {"bfloat16": "float32", "float32": "bfloat16"}[want]
+    d = tmp_path / "run"
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps({"matmul_dtype": other}))
+    assert parse_overrides(TrainConfig, [f"out_dir={d}", "resume=true"]).matmul_dtype == other
+    assert parse_overrides(TrainConfig, [f"out_dir={d}"]).matmul_dtype == want  # a new run (refused later)
+    (d / "config.json").write_text(json.dumps({"seed": 0}))  # a run older than the key ran float32
+    assert parse_overrides(TrainConfig, [f"out_dir={d}", "resume=true"]).matmul_dtype == "float32"
+    (d / "config.json").write_text("{not json")  # check_out_dir reports it; parsing takes the machine's choice
+    assert parse_overrides(TrainConfig, [f"out_dir={d}", "resume=true"]).matmul_dtype == want
 
 
 def test_bad_input_from_the_real_command_line():

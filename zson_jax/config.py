@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 from typing import Any
 
 from omegaconf import OmegaConf
@@ -15,7 +17,7 @@ class TrainConfig:
     split: str = "14_8"  # 18_4, 14_8, normal, or a comma list of unseen target classes
     model: str = "ssnet"  # ssnet, zs_baseline, mjolnir (random: evaluate only); see zson_jax/models/
     self_attention: bool = True  # SSNet's self-attention over the detection rows (false: the paper's ablation)
-    matmul_dtype: str = "bfloat16"  # of the LSTM's product (95% of the FLOPs): bfloat16 with float32 sums, or float32
+    matmul_dtype: str = "auto"  # the LSTM product's (95% of FLOPs): bfloat16 (float32 sums), float32, auto (docs/training.md)
     observe: str = "auto"  # how observations are built, same bits: kernel (CPU), xla, auto (kernel on 1 CPU device)
     attention: str = "auto"  # SSNet's self-attention: kernel (CPU), xla, auto (kernel on 1 CPU device); float32 rounding apart
     attention_kernel_from: int = 16  # environments from which attention=auto takes the kernel (runs before it: 64)
@@ -152,8 +154,26 @@ def parse_overrides(cls, argv: list[str]):
             tname = t if isinstance(t, str) else t.__name__
             raise UserError(f"{k}={v!r}: expected a value of type {tname}")
     cfg = OmegaConf.to_object(base)
+    resolve_matmul_dtype(cfg)
     validate(cfg)
     return cfg
+
+
+def resolve_matmul_dtype(cfg):
+    """matmul_dtype=auto made concrete, so that config.json says what ran: a resumed run keeps its own (from its
+    config.json), anything else takes this machine's (timing.preferred_matmul_dtype)."""
+    if getattr(cfg, "matmul_dtype", None) != "auto":
+        return
+    from zson_jax.models.layers import MATMUL_DTYPES
+    from zson_jax.timing import preferred_matmul_dtype
+
+    saved = None
+    if getattr(cfg, "resume", False):
+        try:  # an unreadable config.json is check_out_dir's to report
+            saved = from_saved(json.loads((Path(cfg.out_dir) / "config.json").read_text()))["matmul_dtype"]
+        except (OSError, ValueError, TypeError):
+            pass
+    cfg.matmul_dtype = saved if saved in MATMUL_DTYPES else preferred_matmul_dtype()
 
 
 def validate(cfg):
@@ -202,9 +222,10 @@ def validate(cfg):
     if hasattr(cfg, "matmul_dtype"):
         from zson_jax.models.layers import MATMUL_DTYPES
 
-        if cfg.matmul_dtype not in MATMUL_DTYPES:
-            raise UserError(f"matmul_dtype={cfg.matmul_dtype!r}: must be one of {', '.join(MATMUL_DTYPES)}"
-                            + closest(cfg.matmul_dtype, MATMUL_DTYPES))
+        if cfg.matmul_dtype not in MATMUL_DTYPES:  # auto is resolved before validation
+            valid = ("auto", *MATMUL_DTYPES)
+            raise UserError(f"matmul_dtype={cfg.matmul_dtype!r}: must be one of {', '.join(valid)}"
+                            + closest(cfg.matmul_dtype, valid))
     if hasattr(cfg, "lr_final_scale") and not 0.0 <= cfg.lr_final_scale <= 1.0:
         raise UserError(f"lr_final_scale={cfg.lr_final_scale}: a share of lr, from 0 to 1")
     if hasattr(cfg, "lr_decay_episodes") and not cfg.lr_decay_episodes > 0:

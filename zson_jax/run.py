@@ -23,7 +23,7 @@ from zson_jax.config import RUN_INDEPENDENT, TrainConfig, from_saved, to_dict
 from zson_jax.errors import UserError
 from zson_jax.ithor import package_path
 from zson_jax.scenes import load_bank
-from zson_jax.timing import cpu_info
+from zson_jax.timing import cpu_info, preferred_matmul_dtype
 from zson_jax.vocab import eval_scene_sets, parse_split
 
 
@@ -31,7 +31,8 @@ def static_config(cfg: TrainConfig, env_cfg: E.EnvConfig) -> Lr.StaticConfig:
     """The one translation of a TrainConfig into the trainer's static settings (train, evaluate, bench)."""
     return Lr.StaticConfig(env=env_cfg, model=cfg.model, num_envs=cfg.num_envs, rollout_steps=cfg.rollout_steps,
                            self_attention=cfg.self_attention, max_grad_norm=cfg.max_grad_norm,
-                           updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype,
+                           updates_per_call=cfg.updates_per_call,
+                           matmul_dtype=preferred_matmul_dtype() if cfg.matmul_dtype == "auto" else cfg.matmul_dtype,
                            attention=attention_impl(cfg), weight_grad=cfg.weight_grad)
 
 

@@ -57,6 +57,18 @@ def cpu_flags() -> str:
     return _cpuinfo().get("flags", platform.processor())
 
 
+# The features whose bfloat16 products run in hardware; without them XLA emulates bfloat16, slower than float32.
+BF16_UNITS = ("amx_bf16", "avx512_bf16")
+
+
+def preferred_matmul_dtype() -> str:
+    """What matmul_dtype=auto takes on this machine: bfloat16 on an accelerator or on a CPU with bfloat16 units,
+    float32 on a CPU without them (there training runs 1.2-1.4x faster in float32: docs/performance.md)."""
+    if jax.default_backend() != "cpu":
+        return "bfloat16"
+    return "bfloat16" if set(BF16_UNITS) & set(cpu_flags().split()) else "float32"
+
+
 def cpu_info() -> dict:
     """The CPU's model name and which of CPU_FEATURES it has."""
     flags = set(cpu_flags().split())
