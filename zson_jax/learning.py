@@ -37,7 +37,7 @@ class StaticConfig:
     num_envs: int = 256
     rollout_steps: int = 20
     self_attention: bool = True
-    matmul_dtype: str = "float32"  # the library default is the exact one; the command line defaults to bfloat16
+    matmul_dtype: str = "float32"  # the library default is the exact one; the command line's auto picks by machine
     attention: str = "xla"  # SSNet's self-attention: "xla" or the CPU "kernel" (models.layers.attend_kernel)
     max_grad_norm: float = 100.0
     updates_per_call: int = 10
