@@ -63,7 +63,7 @@ BF16_UNITS = ("amx_bf16", "avx512_bf16")
 
 def preferred_matmul_dtype() -> str:
     """What matmul_dtype=auto takes on this machine: bfloat16 on an accelerator or on a CPU with bfloat16 units,
-    float32 on a CPU without them (there training runs 1.2-1.4x faster in float32: docs/performance.md)."""
+    float32 on a CPU without them, where float32 trains faster (docs/performance.md has the figures)."""
     if jax.default_backend() != "cpu":
         return "bfloat16"
     return "bfloat16" if set(BF16_UNITS) & set(cpu_flags().split()) else "float32"
