@@ -90,6 +90,8 @@ def assert_user_error(r, msg):
     (["rollout_steps=10", "train_max_steps=8"], "rollout_steps=10: must not exceed the training episode limit "
      "train_max_steps=8"),
     (["train_max_steps=0"], "train_max_steps=0: must be positive"),
+    (["detect_distance=0"], "detect_distance=0.0: metres, must be positive and finite"),
+    (["detect_distance=inf"], "detect_distance=inf: metres, must be positive and finite"),
     (["out_dir=/proc/zson"], "is not writable"),
 ])
 def test_train_bad_input(args, msg):

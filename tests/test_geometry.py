@@ -47,6 +47,38 @@ def test_distance_limit():
     far = obj("B", "Apple", [-0.05, EYE - 0.05, 1.55], [0.05, EYE + 0.05, 1.60])
     vis, _ = visible([near, far])
     assert vis == {"A"}
+    side = obj("C", "Apple", [0.20, EYE - 0.05, 1.55], [0.30, EYE + 0.05, 1.60])  # B is behind A
+    g = SceneGeometry(make_scene([near, far, side], [(0.0, 0.0)]))
+    wide = g.visibility(np.array([(0.0, 0.0)]), distance=1.7)[0][0, 0, 0]
+    assert {o.object_id for o, v in zip(g.objects, wide) if v} == {"A", "C"}
+    assert visible([near, far, side])[0] == {"A"}
+
+
+def test_detect_distance_widens_the_detections_and_leaves_success_at_1_5_m():
+    """compile_scene: a Toaster 2 m ahead and a Mug 1 m ahead of the pose (0, 0) facing +z. At the SPEC's 1.5 m
+    the Mug alone is detected; out to 3 m the Toaster's row joins it (its box projected as for a near object),
+    and success, the target's own 1.5 m test, stays false there; a wall between them hides the Toaster again."""
+    from zson_jax.scenes import compile_scene
+    from zson_jax.vocab import TARGET_INDEX, VOCAB
+
+    toaster = obj("T", "Toaster", [-0.1, EYE - 0.1, 2.0], [0.1, EYE + 0.1, 2.2])
+    mug = obj("M", "Mug", [0.3, EYE - 0.05, 1.0], [0.4, EYE + 0.05, 1.1])
+    points = [(0.0, 0.0), (0.0, 0.25)]
+    pose = 0  # position 0, rotation 0, horizon 0
+    t, m = VOCAB.index("Toaster"), VOCAB.index("Mug")
+    near, far = (compile_scene(make_scene([toaster, mug], points), d) for d in (1.5, 3.0))
+    assert near["seen"][pose, m] and not near["seen"][pose, t]
+    assert far["seen"][pose, m] and far["seen"][pose, t]
+    np.testing.assert_array_equal(far["feat"][pose, m], near["feat"][pose, m])
+    # the Toaster's centre projects to the frame's centre column; its 0.2 m square face at 2 m spans 15 px
+    np.testing.assert_allclose(far["feat"][pose, t], [0.5, 0.5, 15 ** 2 / 300 ** 2], atol=1e-9)
+    for key in ("success", "L", "next_pose", "present", "reachable"):
+        np.testing.assert_array_equal(far[key], near[key])
+    assert not (far["success"][pose] >> TARGET_INDEX["Toaster"]) & 1
+    assert (far["seen"] >= near["seen"]).all() and far["seen"].sum() > near["seen"].sum()
+    wall = obj("W", "Painting", [-1.0, 0.0, 1.6], [1.0, 2.5, 1.7])
+    walled = compile_scene(make_scene([toaster, mug, wall], points), 3.0)
+    assert walled["seen"][pose, m] and not walled["seen"][pose, t]
 
 
 def test_field_of_view_limit():

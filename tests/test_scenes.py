@@ -145,7 +145,7 @@ def test_bank_cache_reused_rebuilt_when_damaged_and_invalidated_by_its_inputs(tm
     builds = []
     monkeypatch.setenv("ZSON_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(SC, "read_package", lambda package: {"read": package.read_bytes()})
-    monkeypatch.setattr(SC, "build_bank", lambda raw: builds.append(raw["read"]) or tiny)
+    monkeypatch.setattr(SC, "build_bank", lambda raw, detect_distance: builds.append(raw["read"]) or tiny)
     package = tmp_path / "objects.json.gz"
     package.write_bytes(b"first")
     bank, info = SC.load_bank(package)
@@ -166,6 +166,11 @@ def test_bank_cache_reused_rebuilt_when_damaged_and_invalidated_by_its_inputs(tm
     monkeypatch.setattr(SC, "_source_hash", lambda: "edited compiler")  # an edit of the compiler's sources
     SC.load_bank(package)
     assert len(builds) == 4 and len(list((tmp_path / "cache").glob("bank-*.npz"))) == 3
+    SC.load_bank(package, detect_distance=5.0)  # another detection range: a file of its own, the default's kept
+    SC.load_bank(package, detect_distance=5.0)
+    assert len(builds) == 5 and len(list((tmp_path / "cache").glob("bank-*-detect5.0.npz"))) == 1
+    SC.load_bank(package)
+    assert len(builds) == 5
 
 
 def test_scene_compile_spawns_workers_only_under_a_safe_main(monkeypatch):

@@ -30,6 +30,7 @@ class TrainConfig:
     shuffle_rows: float = 0.0  # share of training episodes whose detection rows are permuted (SSNet; beyond the paper)
     train_max_steps: int = 30  # actions per training episode at most (the paper's 30; evaluation keeps 100 / 200)
     holdout_val: bool = False  # train without the validation scenes, so that scenes=val measures rooms never trained in
+    detect_distance: float = 1.5  # metres within which objects are detected (SPEC: 1.5; success stays 1.5 m)
     seed: int = 0  # fixes parameters, episodes and sampled actions
     # the recipe (docs/training.md, "Choosing the recipe"): 16 environments x 5 steps, lr 1e-3 falling to 1e-4
     # over the first 300,000 episodes, an entropy floor of 0.5 nats (study r11, chosen on the validation scenes)
@@ -80,7 +81,8 @@ LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "",
                    # added with their defaults equal to what runs computed before them, so that those resume
                    "hide_target": 0.0, "lr_final_scale": 1.0, "lr_decay_episodes": 900_000, "entropy_floor": 0.0,
                    "entropy_floor_coef": 0.1, "shuffle_rows": 0.0, "hidden_partial_reward": True,
-                   "holdout_val": False, "failed_done_reward": 0.0, "train_max_steps": 30}
+                   "holdout_val": False, "failed_done_reward": 0.0, "train_max_steps": 30,
+                   "detect_distance": 1.5}
 
 
 def from_saved(saved: dict) -> dict:
@@ -186,6 +188,8 @@ def validate(cfg):
     if hasattr(cfg, "rollout_steps") and cfg.rollout_steps > limit:
         raise UserError(f"rollout_steps={cfg.rollout_steps}: must not exceed the training episode limit "
                         f"train_max_steps={limit}")
+    if hasattr(cfg, "detect_distance") and not 0 < cfg.detect_distance < float("inf"):
+        raise UserError(f"detect_distance={cfg.detect_distance}: metres, must be positive and finite")
     if hasattr(cfg, "lr") and not cfg.lr > 0:
         raise UserError(f"lr={cfg.lr}: must be positive")
     for k in ("gamma", "gae_tau"):

@@ -87,7 +87,7 @@ class Experiment:
         self.cfg = cfg
         self.split = parse_split(cfg.split)
         self.spec = models.get(cfg.model)
-        self.bank, self.info = bank_info or load_bank(cfg.bank or None)
+        self.bank, self.info = bank_info or load_bank(cfg.bank or None, detect_distance=cfg.detect_distance)
         # A sharded run builds observations with XLA: GSPMD cannot split the kernel's batch and would gather it.
         observe = "xla" if cfg.observe == "auto" and sharded(cfg) else cfg.observe
         self.env_cfg = E.EnvConfig(num_rows=len(self.split.rows), max_steps=cfg.train_max_steps, observe=observe)

@@ -167,12 +167,13 @@ def run(argv: list[str]) -> int:
     resumed = [check_out_dir(mb.cfg) for mb in members]
     groups = programs(members)
     print(f"sweep of {len(members)} members into {out}, {len(groups)} program(s), one after another:")
-    banks = {b: load_bank(b or None) for b in sorted({mb.cfg.bank for mb in members})}
+    banks = {b: load_bank(b[0] or None, detect_distance=b[1])
+             for b in sorted({(mb.cfg.bank, mb.cfg.detect_distance) for mb in members})}
     gflops = matmul_gflops(1024, 2)
     progs, need, secs = [], 0, 0.0
     for g, group in enumerate(groups):
         # programs of one split share its device arrays
-        ex = Experiment(group[0].cfg, banks[group[0].cfg.bank])
+        ex = Experiment(group[0].cfg, banks[group[0].cfg.bank, group[0].cfg.detect_distance])
         what = f"program {g + 1} ({describe(group)})"
         prog = compile_program([mb.cfg for mb in group], vmapped=True, ex=ex, what=what)
         est = estimate_seconds(prog, group, gflops)

@@ -13,6 +13,7 @@ CLI: `python -m zson_jax.scenes summary|visible|show ...` (`zson_jax/scenes/__ma
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -196,18 +197,19 @@ class SceneGeometry:
         self.samples = geo.box_samples(self.lo, self.hi)  # (O, S, 3)
         self.S = self.samples.shape[1]
 
-    def visibility(self, positions: np.ndarray):
-        """positions (P, 2) -> visible (P, 8, 2, O) bool and boxes (P, 8, 2, O, 4) float (pixels)."""
+    def visibility(self, positions: np.ndarray, distance: float = geo.VISIBILITY_DISTANCE):
+        """positions (P, 2) -> visible (P, 8, 2, O) bool and boxes (P, 8, 2, O, 4) float (pixels); `distance`
+        stands for the 1.5 m of the test's second condition."""
         P, O, S = len(positions), len(self.objects), self.S
         cam = np.stack([positions[:, 0], np.full(P, geo.EYE_HEIGHT), positions[:, 1]], -1)
         q = self.samples.reshape(-1, 3)
         obj_of = np.repeat(np.arange(O), S)
         dist = geo.norm3(q[None] - cam[:, None])  # (P, M)
-        cand = (dist <= geo.VISIBILITY_DISTANCE) & ~self.hidden[obj_of][None]
+        cand = (dist <= distance) & ~self.hidden[obj_of][None]
         cam_in = geo.inside(cam[:, None], self.lo[None], self.hi[None])  # (P, O)
-        # Segments are at most 1.5 m long, so only boxes that near the camera can cut them.
+        # Segments are at most `distance` long, so only boxes that near the camera can cut them.
         box_dist = geo.norm3(np.maximum(np.maximum(self.lo[None] - cam[:, None], cam[:, None] - self.hi[None]), 0))
-        near_occ = (box_dist <= geo.VISIBILITY_DISTANCE) & ~cam_in
+        near_occ = (box_dist <= distance) & ~cam_in
         shrink = 0.005  # touching boxes (a mug on a shelf) must not occlude each other at the contact
         lo_s, hi_s = self.lo + shrink, self.hi - shrink
         clear_p, clear_m = [], []
@@ -262,13 +264,18 @@ def detections(vis, boxes, cls):
     return seen, np.where(seen[..., None], feat, 0.0)
 
 
-def compile_scene(scene: RawScene) -> dict:
+def compile_scene(scene: RawScene, detect_distance: float = geo.VISIBILITY_DISTANCE) -> dict:
+    """One scene's arrays. Success is always the 1.5 m visibility test; the detections take detect_distance
+    in its place (beyond the SPEC where it differs: docs/training.md, "Detection range")."""
     dropped = [o.object_id for o in scene.objects if corrupt_box(o)]
     scene = usable_objects(scene)
     positions, pos_stats = clean_positions(scene)
     g = SceneGeometry(scene)
     vis, boxes = g.visibility(positions)
-    seen, feat = detections(vis, boxes, g.cls)
+    if detect_distance != geo.VISIBILITY_DISTANCE:
+        seen, feat = detections(*g.visibility(positions, detect_distance), g.cls)
+    else:
+        seen, feat = detections(vis, boxes, g.cls)
     n = len(positions) * POSES_PER_POSITION
     vis_flat = vis.reshape(n, -1)
     slots = TARGETS_BY_ROOM[scene.room]
@@ -326,7 +333,7 @@ def _spawn_safe() -> bool:
     return spec is not None and spec.name.split(".")[0] in ("zson_jax", "pytest")
 
 
-def _compile_scenes(scenes: list[RawScene]) -> list[dict]:
+def _compile_scenes(scenes: list[RawScene], detect_distance: float = geo.VISIBILITY_DISTANCE) -> list[dict]:
     """compile_scene over the scenes, in worker processes (one per core, at most 8) when there are enough of
     them; the same arrays either way (each scene is compiled alone)."""
     try:
@@ -335,21 +342,22 @@ def _compile_scenes(scenes: list[RawScene]) -> list[dict]:
         cores = os.cpu_count() or 1
     workers = min(cores, 8, len(scenes) // (PARALLEL_FROM // 2))
     if len(scenes) < PARALLEL_FROM or workers < 2 or not _spawn_safe():
-        return [compile_scene(s) for s in scenes]
+        return [compile_scene(s, detect_distance) for s in scenes]
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     # spawn, not fork: the caller may hold XLA's threads, which a forked child must not inherit
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        return list(pool.map(compile_scene, scenes, chunksize=-(-len(scenes) // (2 * workers))))
+        return list(pool.map(functools.partial(compile_scene, detect_distance=detect_distance), scenes,
+                             chunksize=-(-len(scenes) // (2 * workers))))
 
 
-def build_bank(raw: dict[str, RawScene], scenes=None):
+def build_bank(raw: dict[str, RawScene], scenes=None, detect_distance: float = geo.VISIBILITY_DISTANCE):
     """Compile the scenes (default: all of `raw`, in its order) and pack them into one SceneBank (numpy) and a
     JSON-able info dict."""
     t0 = time.perf_counter()
     scenes = list(raw) if scenes is None else list(scenes)
-    comp = _compile_scenes([raw[s] for s in scenes])
+    comp = _compile_scenes([raw[s] for s in scenes], detect_distance)
     K = max(int(c["seen"].sum(1).max()) for c in comp)
     offsets = np.cumsum([0] + [len(c["next_pose"]) for c in comp])
     N = int(offsets[-1])
@@ -378,7 +386,7 @@ def build_bank(raw: dict[str, RawScene], scenes=None):
         target_id=target_id,
         positions=np.concatenate([c["positions"] for c in comp]).astype(np.float32),
     )
-    info = {"scenes": list(scenes), "K": K, "compile_seconds": round(time.perf_counter() - t0, 2),
+    info = {"scenes": list(scenes), "K": K, "detect_distance": detect_distance, "compile_seconds": round(time.perf_counter() - t0, 2),
             "present": [c["present"].tolist() for c in comp],
             "pos_stats": [c["pos_stats"] for c in comp], "num_objects": [c["num_objects"] for c in comp],
             "dropped_objects": {s: c["dropped_objects"] for s, c in zip(scenes, comp) if c["dropped_objects"]}}
@@ -389,20 +397,23 @@ _FIELDS = [f for f in SceneBank.__dataclass_fields__]
 _LOADED = Recent(4)  # (package, cache file and its stat) -> (bank, info): one read per process
 
 
-def load_bank(package: str | Path | None = None, use_cache: bool = True, verbose: bool = False):
+def load_bank(package: str | Path | None = None, use_cache: bool = True, verbose: bool = False,
+              detect_distance: float = geo.VISIBILITY_DISTANCE):
     """The bank of a scene package (default the packaged 120 iTHOR scenes), from the on-disk cache when its key
-    matches, else compiled and cached. info["package"] names the package."""
+    matches, else compiled and cached; detections out to detect_distance metres (compile_scene).
+    info["package"] names the package."""
     package = Path(package) if package else package_path()
     if not package.is_file():
         raise UserError(f"missing scene file {package}")
     key = cache_key(package)
-    path = cache_dir() / f"bank-{key}.npz"
+    far = "" if detect_distance == geo.VISIBILITY_DISTANCE else f"-detect{detect_distance!r}"
+    path = cache_dir() / f"bank-{key}{far}.npz"
     if not use_cache:
-        return _compile_and_cache(package, key, None, verbose)
+        return _compile_and_cache(package, key, None, verbose, detect_distance)
     memo = _LOADED.get(_memo_key(package, path))
     if memo is not None:  # a process that builds several experiments (a sweep, the tests) reads the file once
         return memo[0], dict(memo[1], package=str(package))
-    bank, info = _load_or_compile(package, key, path, verbose)
+    bank, info = _load_or_compile(package, key, path, verbose, detect_distance)
     for f in _FIELDS:
         getattr(bank, f).flags.writeable = False  # shared by every experiment of the process: read-only
     if (mk := _memo_key(package, path)) is not None:
@@ -418,7 +429,7 @@ def _memo_key(package: Path, path: Path):
     return str(package.resolve()), str(path), st.st_mtime_ns, st.st_size
 
 
-def _load_or_compile(package: Path, key: str, path: Path, verbose: bool):
+def _load_or_compile(package: Path, key: str, path: Path, verbose: bool, detect_distance: float):
     cached = _read_cache(path)
     if cached is not None:
         return cached[0], dict(cached[1], package=str(package))
@@ -430,7 +441,7 @@ def _load_or_compile(package: Path, key: str, path: Path, verbose: bool):
         cached = _read_cache(path)
         if cached is not None:
             return cached[0], dict(cached[1], package=str(package))
-        return _compile_and_cache(package, key, path, verbose)
+        return _compile_and_cache(package, key, path, verbose, detect_distance)
 
 
 def _read_cache(path: Path):
@@ -443,11 +454,11 @@ def _read_cache(path: Path):
         return None  # a damaged cache (a truncated file is no zip) is rebuilt
 
 
-def _compile_and_cache(package: Path, key: str, path: Path | None, verbose: bool):
+def _compile_and_cache(package: Path, key: str, path: Path | None, verbose: bool, detect_distance: float):
     raw = read_package(package)
     if verbose:
         print(f"compiling {len(raw)} scenes (cache key {key}) ...", file=sys.stderr)
-    bank, info = build_bank(raw)
+    bank, info = build_bank(raw, detect_distance=detect_distance)
     if path is not None:
         tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
         np.savez(tmp, info=json.dumps(info), **{f: getattr(bank, f) for f in _FIELDS})
