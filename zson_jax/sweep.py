@@ -124,6 +124,8 @@ def describe(group: list[Member]) -> str:
     if c.model == "ssnet":
         fixed += f" self_attention={str(c.self_attention).lower()}"
     fixed += f" matmul_dtype={c.matmul_dtype}"
+    if c.detect_distance != TrainConfig.detect_distance:  # another bank: worth naming
+        fixed += f" detect_distance={c.detect_distance:g}"
     return f"{fixed}, {len(group)} member(s) vmapped: " + "; ".join(mb.name for mb in group)
 
 
