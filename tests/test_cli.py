@@ -469,7 +469,8 @@ def test_run_from_before_the_added_keys_resumes(tmp_path):
 def test_checkpoint_from_before_an_added_field_restores(tmp_path):
     """A checkpoint written before the environment state gained `hidden` and the runner its episode count
     (run.ADDED_FIELDS) restores, `hidden` from the template (no hidden episode), the count from the host's,
-    every other leaf as saved; a checkpoint of another shape is still refused with one error."""
+    every other leaf as saved; a checkpoint of another shape, or one whose files are damaged or missing, is still
+    refused with one error."""
     from flax import serialization
 
     from zson_jax.config import parse_overrides, TrainConfig
@@ -506,6 +507,14 @@ def test_checkpoint_from_before_an_added_field_restores(tmp_path):
     ck.mngr.restore = lambda *a, **k: pytest.fail("a mismatched checkpoint was read")
     with pytest.raises(UserError, match="saved float32.4, "):
         ck.restore(other, {"updates": 0, "episodes": 0, "env_steps": 0})
+    del ck.mngr.restore
+    # a copy that left out the largest array file (as a machine move did): named, with the way back
+    ck.save(4, state, {"updates": 4, "episodes": 8, "env_steps": 80})
+    max((tmp_path / "checkpoints" / "4").rglob("d/*"), key=lambda f: f.stat().st_size).unlink()
+    with pytest.raises(UserError, match=r"checkpoint 4 cannot be restored into this config \(its array files are "
+                                        r"missing or damaged: .*; move .*checkpoints/4 away to resume from "
+                                        r"checkpoint 3\)$"):
+        ck.restore(template, {"updates": 0, "episodes": 0, "env_steps": 0})
     (tmp_path / "checkpoints" / "3" / "default" / "_METADATA").write_text("damaged")
     with pytest.raises(UserError, match="checkpoint 3 cannot be restored into this config .its metadata is unre"):
-        ck.restore(template, {"updates": 0, "episodes": 0, "env_steps": 0})
+        ck.restore(template, {"updates": 0, "episodes": 0, "env_steps": 0}, step=3)

@@ -146,6 +146,7 @@ class Checkpoints:
         import orbax.checkpoint as ocp
 
         self.ocp = ocp
+        self.directory = directory.resolve()
         self.mngr = ocp.CheckpointManager(directory.resolve(), options=ocp.CheckpointManagerOptions(
             max_to_keep=2, create=True, enable_async_checkpointing=False),
             item_handlers=ocp.StandardCheckpointHandler())  # so that item_metadata can read the saved shapes
@@ -188,8 +189,12 @@ class Checkpoints:
             raise refuse(diff)
         try:
             tree = self.mngr.restore(step, args=self.ocp.args.StandardRestore(jax.tree.map(spec, older)))
-        except Exception as e:  # damaged array files
-            raise refuse(f"its arrays are unreadable: {type(e).__name__}: {str(e).splitlines()[0][:160]}") from None
+        except Exception as e:  # damaged or missing array files (a copy that left out the large ones)
+            why = str(e).splitlines()[0].split(" See full TensorStore details")[0][:160]
+            earlier = [s for s in self.mngr.all_steps() if s < step]
+            hint = (f"; move {self.directory / str(step)} away to resume from checkpoint {max(earlier)}"
+                    if earlier else "")
+            raise refuse(f"its array files are missing or damaged: {why}{hint}") from None
         tree = _fields(tree, added, template=target) if added else tree
         runner = serialization.from_state_dict(template_runner, tree["runner"])
         host = {k: v.item() for k, v in tree["host"].items()}
