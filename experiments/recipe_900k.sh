@@ -25,10 +25,13 @@
 #   r32: r26 with detections at any distance (detect_distance=100; success stays 1.5 m), as the released code's
 #        offline detections may have been (docs/training.md, "detect_distance")
 #   r33: r27 with them
+#   r34: r32 with the released code's partial-reward scale (partial_reward_scale=0.1): with far detections the most
+#        similar object may be in view from the first steps, where the paper's scale pays a large reward that
+#        points nowhere (a guess from r32's later take-off, not measured)
 # Each study spells out its schedule and floor, so that it keeps its settings (and resumes) whatever the defaults.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25|r26|r27|r28|r29|r30|r31|r32|r33 [core] [runs_dir] [split]}
+study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25|r26|r27|r28|r29|r30|r31|r32|r33|r34 [core] [runs_dir] [split]}
 core=${2:-0}
 runs=${3:-runs}
 split=${4:-14_8}
@@ -51,7 +54,8 @@ case "$study" in
   r31) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true train_max_steps=100 eval_every=50000" ;;
   r32) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true detect_distance=100 eval_every=50000" ;;
   r33) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true detect_distance=100 eval_every=50000" ;;
-  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27, r28, r29, r30, r31, r32, r33)" >&2; exit 2 ;;
+  r34) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true detect_distance=100 partial_reward_scale=0.1 eval_every=50000" ;;
+  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27, r28, r29, r30, r31, r32, r33, r34)" >&2; exit 2 ;;
 esac
 export XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 exec taskset -c "$core" "${PY:-.venv/bin/python}" -m zson_jax.sweep out_dir="$runs/recipe_${split}_$study" \
