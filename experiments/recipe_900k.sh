@@ -25,9 +25,10 @@
 #   r32: r26 with detections at any distance (detect_distance=100; success stays 1.5 m), as the released code's
 #        offline detections may have been (docs/training.md, "detect_distance")
 #   r33: r27 with them
-#   r34: r32 with the released code's partial-reward scale (partial_reward_scale=0.1): with far detections the most
-#        similar object may be in view from the first steps, where the paper's scale pays a large reward that
-#        points nowhere (a guess from r32's later take-off, not measured)
+#   r34: r32 with the released code's partial-reward scale (partial_reward_scale=0.1): with far detections 71% of
+#        the partial reward's best cosine is in view at the start pose on average, against 43% at 1.5 m
+#        (experiments/partial_reward_at_start.py), where the paper's scale pays a large reward that points nowhere
+#        (a guess at r32's later take-off)
 # Each study spells out its schedule and floor, so that it keeps its settings (and resumes) whatever the defaults.
 set -euo pipefail
 cd "$(dirname "$0")/.."
