@@ -47,7 +47,8 @@ def main(argv):
         raise UserError(f"distances must be positive and finite metres, got {' '.join(argv[1:])!r}")
     cos = cosine_matrix()
     print(f"split {split.name}, training scenes, every pose as a start, seen targets:")
-    print("| detect_distance | largest other cosine in view | share of the scene's largest | the scene's largest in view |")
+    print("| detect_distance | largest other cosine in view | share of the scene's largest "
+          "| the scene's largest in view |")
     print("|---|---|---|---|")
     for d in distances:
         bank, _ = load_bank(detect_distance=d)

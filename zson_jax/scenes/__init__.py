@@ -266,7 +266,7 @@ def detections(vis, boxes, cls):
 
 def compile_scene(scene: RawScene, detect_distance: float = geo.VISIBILITY_DISTANCE) -> dict:
     """One scene's arrays. Success is always the 1.5 m visibility test; the detections take detect_distance
-    in its place (beyond the SPEC where it differs: docs/training.md, "Detection range")."""
+    in its place (beyond the SPEC where it differs: docs/training.md, `detect_distance`)."""
     dropped = [o.object_id for o in scene.objects if corrupt_box(o)]
     scene = usable_objects(scene)
     positions, pos_stats = clean_positions(scene)
@@ -386,7 +386,8 @@ def build_bank(raw: dict[str, RawScene], scenes=None, detect_distance: float = g
         target_id=target_id,
         positions=np.concatenate([c["positions"] for c in comp]).astype(np.float32),
     )
-    info = {"scenes": list(scenes), "K": K, "detect_distance": detect_distance, "compile_seconds": round(time.perf_counter() - t0, 2),
+    info = {"scenes": list(scenes), "K": K, "detect_distance": detect_distance,
+            "compile_seconds": round(time.perf_counter() - t0, 2),
             "present": [c["present"].tolist() for c in comp],
             "pos_stats": [c["pos_stats"] for c in comp], "num_objects": [c["num_objects"] for c in comp],
             "dropped_objects": {s: c["dropped_objects"] for s, c in zip(scenes, comp) if c["dropped_objects"]}}
