@@ -129,6 +129,7 @@ def draw(entries: list[dict], opts: dict, out: Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     x, n = opts["x"], opts["smooth"]
     has_eval = any(eval_series(rows, x) for e in entries for _, rows in e["seeds"])
@@ -167,6 +168,7 @@ def draw(entries: list[dict], opts: dict, out: Path) -> Path:
     for pi, (key, title) in enumerate(panels):
         axes[pi].set_title(title, fontsize=10)
         axes[pi].set_xlabel(x.replace("_", " "))
+        axes[pi].xaxis.set_major_formatter(FuncFormatter(_short_count))  # full counts run together at 10^5 and up
         axes[pi].grid(alpha=0.3)
     for ax in axes[len(panels):]:
         ax.axis("off")
@@ -211,3 +213,13 @@ def main(argv) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def _short_count(v, _pos=None) -> str:
+    """A tick's count as 250k or 1.5M (0 as 0)."""
+    a = abs(v)
+    if a >= 1e6:
+        return f"{v / 1e6:g}M"
+    if a >= 1e3:
+        return f"{v / 1e3:g}k"
+    return f"{v:g}"
