@@ -124,6 +124,16 @@ def eval_series(rows: list[dict], x: str):
     return out
 
 
+def _short_count(v, _pos=None) -> str:
+    """A tick's count as 250k or 1.5M (0 as 0)."""
+    a = abs(v)
+    if a >= 1e6:
+        return f"{v / 1e6:g}M"
+    if a >= 1e3:
+        return f"{v / 1e3:g}k"
+    return f"{v:g}"
+
+
 def draw(entries: list[dict], opts: dict, out: Path) -> Path:
     import matplotlib
 
@@ -214,12 +224,3 @@ def main(argv) -> int:
 if __name__ == "__main__":
     sys.exit(main())
 
-
-def _short_count(v, _pos=None) -> str:
-    """A tick's count as 250k or 1.5M (0 as 0)."""
-    a = abs(v)
-    if a >= 1e6:
-        return f"{v / 1e6:g}M"
-    if a >= 1e3:
-        return f"{v / 1e3:g}k"
-    return f"{v:g}"
