@@ -32,7 +32,9 @@ def start_share(bank, split, cos):
             best = cs.max()
             if best <= 0:
                 continue
-            mean.append(cs.mean()); share.append((cs / best).mean()); full.append((cs >= best - 1e-6).mean())
+            mean.append(cs.mean())
+            share.append((cs / best).mean())
+            full.append((cs >= best - 1e-6).mean())
     return np.mean(mean), np.mean(share), np.mean(full)
 
 

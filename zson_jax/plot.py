@@ -223,4 +223,3 @@ def main(argv) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-

@@ -147,7 +147,7 @@ class Checkpoints:
 
         self.ocp = ocp
         self.directory = directory.resolve()
-        self.mngr = ocp.CheckpointManager(directory.resolve(), options=ocp.CheckpointManagerOptions(
+        self.mngr = ocp.CheckpointManager(self.directory, options=ocp.CheckpointManagerOptions(
             max_to_keep=2, create=True, enable_async_checkpointing=False),
             item_handlers=ocp.StandardCheckpointHandler())  # so that item_metadata can read the saved shapes
 
