@@ -83,6 +83,9 @@ def assert_user_error(r, msg):
     (["hidden_partial_reward=false"],
      "hidden_partial_reward=false acts only in the episodes that hide_target hides; hide_target=0"),
     (["shuffle_rows=2"], "shuffle_rows=2.0: a share of the training episodes, from 0 to 1"),
+    (["vocab_targets=-0.5"], "vocab_targets=-0.5: a share of the training episodes, from 0 to 1"),
+    (["vocab_targets=0.5", "detect_distance=100"], "vocab_targets judges a vocabulary target's success by its "
+     "detection, which is the success test only at detect_distance=1.5; detect_distance=100.0"),
     (["failed_done_reward=0.5"], "failed_done_reward=0.5: a penalty, at most 0"),
     (["failed_done_reward=nan"], "failed_done_reward=nan: a penalty, at most 0"),
     (["shuffle_rows=1", "model=zs_baseline"], "shuffle_rows is SSNet's (its rows input); model=zs_baseline"),
@@ -467,8 +470,9 @@ def test_run_from_before_the_added_keys_resumes(tmp_path):
 
 
 def test_checkpoint_from_before_an_added_field_restores(tmp_path):
-    """A checkpoint written before the environment state gained `hidden` and the runner its episode count
-    (run.ADDED_FIELDS) restores, `hidden` from the template (no hidden episode), the count from the host's,
+    """A checkpoint written before the environment state gained `hidden`, `shuffle` and `vtarget` and the runner its
+    episode count (run.ADDED_FIELDS) restores, those from the template (no hidden, shuffled or vocabulary-target
+    episode; into an abstract template, -1 for vtarget), the count from the host's,
     every other leaf as saved; a checkpoint of another shape, or one whose files are damaged or missing, is still
     refused with one error."""
     from flax import serialization
@@ -480,7 +484,7 @@ def test_checkpoint_from_before_an_added_field_restores(tmp_path):
     ex = Experiment(parse_overrides(TrainConfig, TINY))
     runner = jax.jit(ex.init)(jax.random.PRNGKey(1), ex.hp, ex.env_params)
     old = serialization.to_state_dict(runner)
-    del old["env_state"]["hidden"], old["env_state"]["shuffle"], old["episodes"]
+    del old["env_state"]["hidden"], old["env_state"]["shuffle"], old["env_state"]["vtarget"], old["episodes"]
     ck = Checkpoints(tmp_path / "checkpoints")
     host = {"updates": np.asarray(3), "episodes": np.asarray(7), "env_steps": np.asarray(60)}
     ck.mngr.save(3, args=ck.ocp.args.StandardSave({"runner": old, "host": host}))
@@ -489,7 +493,7 @@ def test_checkpoint_from_before_an_added_field_restores(tmp_path):
     step, state, h = ck.restore(template, {"updates": 0, "episodes": 0, "env_steps": 0})
     assert step == 3 and h == {"updates": 3, "episodes": 7, "env_steps": 60}
     assert not np.asarray(state.env_state.hidden).any() and int(state.episodes) == 7
-    assert not np.asarray(state.env_state.shuffle).any()
+    assert not np.asarray(state.env_state.shuffle).any() and (np.asarray(state.env_state.vtarget) == -1).all()
     for a, b in zip(jax.tree.leaves(jax.device_get(state.replace(episodes=runner.episodes))),
                     jax.tree.leaves(jax.device_get(runner))):
         np.testing.assert_array_equal(a, b)

@@ -205,3 +205,106 @@ def test_shuffle_rows_share_leaves_the_draws_alone(world):
         np.testing.assert_array_equal(swept_obs[m], obs)
         np.testing.assert_array_equal(swept_state.shuffle[m], state.shuffle)
     assert (swept_state.shuffle[1] > 0).any()
+
+
+@pytest.fixture(scope="module")
+def vocab_world(world):
+    """The 14_8 world's numpy references for vocabulary targets: each kept row's visibility at each pose and the
+    rows' cosine similarities to each other, from the word vectors."""
+    from zson_jax.embeddings import class_matrix
+    from zson_jax.vocab import VOCAB
+
+    b, p, *_ = world
+    split = parse_split("14_8")
+    vis = np.zeros((len(np.asarray(b.det_class)), len(split.rows)), bool)
+    rows, _ = world[-1]
+    pose, slot = np.nonzero(rows >= 0)
+    vis[pose, rows[pose, slot]] = True
+    words = class_matrix([VOCAB[r] for r in split.rows])
+    words = words / np.linalg.norm(words, axis=1, keepdims=True)
+    return vis, words @ words.T
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2 ** 31 - 1), actions=st.lists(st.integers(0, 5), min_size=1, max_size=70),
+       hide=st.booleans())
+def test_vocabulary_target_episodes(world, vocab_world, seed, actions, hide):
+    """vocab_targets=1: every episode seeks a vocabulary class of its scene's list, not one of the 22: the input's
+    CS column is each row's cosine similarity to that class, success is Done with the class detected, the partial
+    reward is the best CS in view (without the class's own row where it is hidden, whose row then reads as a class
+    out of view)."""
+    b, p, reset, step, observe, ref = world
+    vis, row_cos = vocab_world
+    p = p.replace(vocab_targets=jnp.float32(1.0), hide_target=jnp.float32(float(hide)))
+    key = jax.random.PRNGKey(seed)
+    state, obs = reset(p, key)
+    next_pose = np.asarray(b.next_pose)
+    for i, a in enumerate(actions):
+        prev = jax.device_get(state)
+        vt = int(prev.vtarget)
+        assert vt in np.asarray(p.vocab_rows)[int(prev.scene), :int(p.vocab_count[int(prev.scene)])]
+        assert bool(prev.hidden) == hide and int(prev.L) == 0
+        want = np.asarray(observe(p, state.pose, state.target)).copy()
+        want[:, 4] = row_cos[vt]
+        if hide:
+            want[vt] = [0.0, 0.0, 0.0, 0.0, np.median(np.delete(row_cos[vt], vt))]
+        np.testing.assert_allclose(np.asarray(obs), want, atol=1e-6)
+        words = E.random_words(jax.random.fold_in(key, i), (E.RESET_WORDS,))
+        state, obs, reward, done, info = step(p, state, jnp.int32(a), words)
+        assert bool(info["success"]) == (a == 5 and vis[int(prev.pose), vt])
+        seen = vis[int(next_pose[int(prev.pose), a])].copy()
+        seen[vt] &= not hide
+        cs = max(0.0, row_cos[vt][seen].max(initial=0.0))
+        if a == 5:
+            assert float(reward) == (5.0 if vis[int(prev.pose), vt] else 0.0)
+        elif cs > float(prev.cs_max) + 1e-5:
+            assert float(reward) == pytest.approx(SCALE * cs, abs=1e-5)
+        else:  # the same view's best, or less: no gain
+            assert float(reward) == pytest.approx(-0.01)
+
+
+def test_vocabulary_targets_share_and_lists(world, vocab_world):
+    """vocab_targets=p gives about a share p of the episodes a vocabulary target, from the reset words without new
+    randomness (the other fields as at p=0, L set to 0); the scenes' lists hold classes of the vocabulary that
+    are not targets, are detected somewhere in the scene, and from no more of its poses than the 22 targets are
+    at most; several of them per training scene. A seen target's detection is its success test (at 1.5 m), which
+    a vocabulary target's success reuses."""
+    from zson_jax.vocab import TARGETS, VOCAB
+
+    b, p, *_ = world
+    vis, _ = vocab_world
+    split = parse_split("14_8")
+    cfg = E.EnvConfig(num_rows=93, max_steps=MAX_STEPS)
+    draw = jax.jit(jax.vmap(lambda p, w: E.reset_from_words(cfg, p, w)[0], in_axes=(None, 0)))
+    words = E.reset_words(jax.random.PRNGKey(7), 4000)
+    half = p.replace(hide_target=jnp.float32(0.5))
+    plain = jax.device_get(draw(half, words))
+    some = jax.device_get(draw(half.replace(vocab_targets=jnp.float32(0.3)), words))
+    assert (plain.vtarget == -1).all() and 0.27 < (some.vtarget >= 0).mean() < 0.33
+    assert abs(((some.vtarget >= 0) & some.hidden).mean() - 0.3 * 0.5) < 0.03  # the two draws independent
+    for f in ("pose", "scene", "slot", "target", "t", "max_steps", "cs_max", "hidden", "shuffle"):
+        np.testing.assert_array_equal(getattr(plain, f), getattr(some, f))
+    np.testing.assert_array_equal(some.L, np.where(some.vtarget >= 0, 0, plain.L))
+    # a sweep's members carry their own shares (the branch on the share becomes a select): the same episodes
+    swept = jax.jit(jax.vmap(jax.vmap(lambda sh, w: E.reset_from_words(cfg, half.replace(vocab_targets=sh), w),
+                                      in_axes=(None, 0)), in_axes=(0, None)))
+    swept_state, swept_obs = jax.device_get(swept(jnp.asarray([0.0, 0.3], jnp.float32), words[:64]))
+    alone = jax.jit(jax.vmap(lambda p, w: E.reset_from_words(cfg, p, w), in_axes=(None, 0)))
+    for m, sh in enumerate((0.0, 0.3)):
+        state, obs = jax.device_get(alone(half.replace(vocab_targets=jnp.float32(sh)), words[:64]))
+        np.testing.assert_array_equal(swept_obs[m], obs)
+        np.testing.assert_array_equal(swept_state.vtarget[m], state.vtarget)
+    assert (swept_state.vtarget[1] >= 0).any() and (swept_state.vtarget[0] == -1).all()
+    rows, count = np.asarray(p.vocab_rows), np.asarray(p.vocab_count)
+    off, n = np.asarray(b.pose_offset), np.asarray(b.num_poses)
+    success = np.asarray(b.success)
+    fracs = [((success[o:o + k] >> t) & 1).mean() for o, k, tr in zip(off, n, np.asarray(b.is_train)) if tr
+             for t in range(len(TARGETS))]
+    for s in np.flatnonzero(np.asarray(b.is_train)):
+        names = [VOCAB[split.rows[r]] for r in rows[s, :count[s]]]
+        assert len(names) >= 5 and not set(names) & set(TARGETS)
+        frac = vis[off[s]:off[s] + n[s], rows[s, :count[s]]].mean(0)
+        assert (frac > 0).all() and (frac <= max(fracs)).all()
+    for t, name in enumerate(TARGETS):
+        if name in split.seen:
+            np.testing.assert_array_equal(vis[:, split.rows.index(VOCAB.index(name))], (success >> t) & 1 == 1)

@@ -28,6 +28,7 @@ class TrainConfig:
     hidden_partial_reward: bool = True  # the partial reward in those episodes (false: step penalty and success only)
     failed_done_reward: float = 0.0  # the reward of a Done without the target in view (Algorithm 1: 0; beyond the paper)
     shuffle_rows: float = 0.0  # share of training episodes whose detection rows are permuted (SSNet; beyond the paper)
+    vocab_targets: float = 0.0  # share of training episodes whose target is a vocabulary class, not one of the 22 (SSNet; beyond the paper)
     train_max_steps: int = 30  # actions per training episode at most (the paper's 30; evaluation keeps 100 / 200)
     holdout_val: bool = False  # train without the validation scenes, so that scenes=val measures rooms never trained in
     detect_distance: float = 1.5  # metres within which objects are detected (SPEC: 1.5; success stays 1.5 m)
@@ -82,7 +83,7 @@ LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "",
                    "hide_target": 0.0, "lr_final_scale": 1.0, "lr_decay_episodes": 900_000, "entropy_floor": 0.0,
                    "entropy_floor_coef": 0.1, "shuffle_rows": 0.0, "hidden_partial_reward": True,
                    "holdout_val": False, "failed_done_reward": 0.0, "train_max_steps": 30,
-                   "detect_distance": 1.5}
+                   "detect_distance": 1.5, "vocab_targets": 0.0}
 
 
 def from_saved(saved: dict) -> dict:
@@ -234,13 +235,17 @@ def validate(cfg):
         raise UserError(f"lr_final_scale={cfg.lr_final_scale}: a share of lr, from 0 to 1")
     if hasattr(cfg, "lr_decay_episodes") and not cfg.lr_decay_episodes > 0:
         raise UserError(f"lr_decay_episodes={cfg.lr_decay_episodes}: must be positive")
-    for k, what in (("hide_target", "its rows input and partial reward"), ("shuffle_rows", "its rows input")):
+    for k, what in (("hide_target", "its rows input and partial reward"), ("shuffle_rows", "its rows input"),
+                    ("vocab_targets", "its rows input and partial reward")):
         if getattr(cfg, k, 0.0) == 0.0:
             continue
         if not 0.0 <= getattr(cfg, k) <= 1.0:
             raise UserError(f"{k}={getattr(cfg, k)}: a share of the training episodes, from 0 to 1")
         if getattr(cfg, "model", "ssnet") != "ssnet":
             raise UserError(f"{k} is SSNet's ({what}); model={cfg.model}")
+    if getattr(cfg, "vocab_targets", 0.0) > 0.0 and getattr(cfg, "detect_distance", 1.5) != 1.5:
+        raise UserError(f"vocab_targets judges a vocabulary target's success by its detection, which is the success "
+                        f"test only at detect_distance=1.5; detect_distance={cfg.detect_distance}")
     if not getattr(cfg, "failed_done_reward", 0.0) <= 0.0:
         raise UserError(f"failed_done_reward={cfg.failed_done_reward}: a penalty, at most 0 (a reward for failing "
                         f"would teach Done everywhere)")

@@ -12,7 +12,8 @@ Training episodes (SPEC section 5; our choices where it is silent): a room type 
 of that room uniformly among those with at least one seen target that can be found; a target uniformly among
 the split's seen targets of the room whose success is reachable in that scene; a start position uniformly
 among the scene's positions, a rotation uniformly of the 8, horizon 0. Start poses that already see the
-target (L = 1) are kept, as in the released code.
+target (L = 1) are kept, as in the released code. Beyond the paper, `vocab_targets` gives a share of the
+episodes a target among the vocabulary classes that are not one of the 22 (`EnvParams.vocab_rows`).
 """
 
 from __future__ import annotations
@@ -27,12 +28,12 @@ import numpy as np
 from flax import struct
 
 from zson_jax import kernels
-from zson_jax.embeddings import cosine_matrix
+from zson_jax.embeddings import class_matrix, cosine_matrix
 from zson_jax.errors import UserError
 from zson_jax.actions import DONE
 from zson_jax.recent import Recent
 from zson_jax.scenes import NUM_ROT, SceneBank, pose_index
-from zson_jax.vocab import ROOM_TYPES, TARGETS, VOCAB_INDEX, Split
+from zson_jax.vocab import ROOM_TYPES, TARGETS, VOCAB, VOCAB_INDEX, Split
 
 OBSERVE_IMPLS = ("auto", "kernel", "xla")
 STEP_PENALTY = -0.01
@@ -78,6 +79,11 @@ class EnvParams:
     hidden_partial_reward: jax.Array  # () bool, traced: the partial reward in those episodes (false: none there)
     failed_done_reward: jax.Array  # () float, traced: the reward of a Done without the target in view (Algorithm 1: 0)
     shuffle_rows: jax.Array  # () float, traced: the share of training episodes whose input rows are permuted
+    vocab_targets: jax.Array  # () float, traced: the share of training episodes whose target is a vocabulary class
+    row_cos_t: jax.Array  # (num_rows, num_rows) cosine similarity of each kept row's class, as a target, to each row
+    row_hidden_cs: jax.Array  # (num_rows,) the CS its hidden row shows, as hidden_cs does for the 22
+    vocab_rows: jax.Array  # (S, V) the rows a vocabulary-target episode of the scene draws from, padded
+    vocab_count: jax.Array  # (S,) how many
     extra: dict = struct.field(default_factory=dict)  # per-split tables of one model (ModelSpec.tables)
 
 
@@ -94,6 +100,7 @@ class EnvState:
     rewarded: jax.Array  # uint32 bitmask of the target's parent classes already rewarded (hierarchical reward)
     hidden: jax.Array  # bool: the target's own row is hidden in this episode (EnvParams.hide_target)
     shuffle: jax.Array  # int32: 0, rows as they are; else 1 + the episode's row permutation (`row_permutation`)
+    vtarget: jax.Array  # int32: -1, the target is `target`; else the input row of the vocabulary class sought
 
 
 _PARAMS = Recent(4)  # the last few (bank, split, ...) arrays of this process
@@ -171,6 +178,10 @@ def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, pack
     cos_hidden[target_row[own], own] = 0.0
     cs_max_hidden = view_cs_max(row_of_vocab[det_class], cos_hidden)
     hidden_cs = hidden_row_cs(cos, target_row)
+    words = class_matrix([VOCAB[r] for r in split.rows], glove_path)
+    words = words / np.linalg.norm(words, axis=1, keepdims=True)
+    row_cos_t = (words @ words.T).astype(np.float32)
+    vocab_rows, vocab_count = vocab_target_rows(bank, split, row_slot, K)
     # device_put, not jnp.asarray: that converts each new shape with a compiled program (26 here, a second)
     dev = jax.device_put
     return EnvParams(bank=dev(bank), cos=dev(cos), cos_t=dev(np.ascontiguousarray(cos.T)),
@@ -187,7 +198,29 @@ def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, pack
                      partial_reward_scale=dev(np.float32(1.0)), partial_reward=dev(np.bool_(True)),
                      hide_target=dev(np.float32(0.0)), hidden_partial_reward=dev(np.bool_(True)),
                      shuffle_rows=dev(np.float32(0.0)), failed_done_reward=dev(np.float32(0.0)),
+                     vocab_targets=dev(np.float32(0.0)), row_cos_t=dev(row_cos_t),
+                     row_hidden_cs=dev(hidden_row_cs(row_cos_t.T, np.arange(len(split.rows)))),
+                     vocab_rows=dev(vocab_rows), vocab_count=dev(vocab_count),
                      extra=dev(tables(bank, split, glove_path, package)) if tables else {})
+
+
+def vocab_target_rows(bank: SceneBank, split: Split, row_slot: np.ndarray, K: int):
+    """(S, V) int32 and (S,): per scene, the kept rows whose class can be a vocabulary target there: not one of
+    the 22 targets, visible from some pose of the scene, and from no larger share of its poses than the 22
+    targets are at most in the training scenes (about a quarter), so that a table or a counter top seen from
+    everywhere does not teach a Done anywhere."""
+    offsets, counts = np.asarray(bank.pose_offset), np.asarray(bank.num_poses)
+    frac = np.add.reduceat(row_slot < K, offsets, axis=0) / counts[:, None]  # (S, rows)
+    bits = (np.asarray(bank.success)[:, None] >> np.arange(len(TARGETS))) & 1
+    target_frac = np.add.reduceat(bits, offsets, axis=0) / counts[:, None]  # (S, 22)
+    cap = target_frac[np.asarray(bank.is_train)].max()
+    not_target = ~np.isin(np.asarray(split.rows), [VOCAB_INDEX[t] for t in TARGETS])
+    ok = (frac > 0) & (frac <= cap) & not_target
+    count = ok.sum(1).astype(np.int32)
+    rows = np.zeros((len(ok), max(int(count.max()), 1)), np.int32)
+    for s in range(len(ok)):
+        rows[s, :count[s]] = np.flatnonzero(ok[s])
+    return rows, count
 
 
 def hidden_row_cs(cos: np.ndarray, own_rows: np.ndarray) -> np.ndarray:
@@ -251,10 +284,32 @@ def visible_cs_max(params: EnvParams, pose, target, hidden=False):
     return jnp.where(hidden, params.cs_max_hidden[pose, target], params.cs_max[pose, target])
 
 
+def _row_visible(params: EnvParams, pose):
+    """(num_rows,) bool: each kept row's class is detected from the pose."""
+    return params.row_slot[pose] < params.slot_feat.shape[1] - 1
+
+
+def _with_vocab(params: EnvParams, fn, x):
+    """fn(x) where the run has vocabulary targets, else x: a branch on the run's share, so that a run without
+    them pays nothing (with the selects alone the environment ran 1.8x slower, training at 16 x 5 13%); in a
+    sweep, whose shares are batched, it becomes a select of both sides."""
+    return jax.lax.cond(params.vocab_targets > 0, fn, lambda x: x, x)
+
+
+def vocab_cs_max(params: EnvParams, pose, vtarget, hidden=False):
+    """`visible_cs_max` for a vocabulary target (input row `vtarget`): from the pose's detections, as that
+    episode's target has no per-pose table."""
+    own = (jnp.arange(params.row_cos_t.shape[0]) == vtarget) & hidden
+    cs = jnp.where(_row_visible(params, pose) & ~own, params.row_cos_t[jnp.maximum(vtarget, 0)], 0.0)
+    return jnp.max(cs, initial=0.0)
+
+
 def semantic_reward(params: EnvParams, state: EnvState, nxt):
     """Algorithm 1's partial reward: a visible row whose CS to the target beats the episode's CS_max gives
     scale * CS and raises CS_max. Returns (gain, reward where gain, the state after a gain)."""
     cs = visible_cs_max(params, nxt, state.target, state.hidden)
+    cs = _with_vocab(params, lambda cs: jnp.where(state.vtarget >= 0, vocab_cs_max(
+        params, nxt, state.vtarget, state.hidden), cs), cs)
     gain = cs > state.cs_max
     return gain, params.partial_reward_scale * cs, state.replace(cs_max=jnp.where(gain, cs, state.cs_max))
 
@@ -271,8 +326,17 @@ def observe_state(cfg: EnvConfig, params: EnvParams, state: EnvState):
     obs = fn(cfg, params, state.pose, state.target)
     if fn is not rows_observation:
         return obs
-    own = (jnp.arange(obs.shape[0]) == params.target_row[state.target]) & state.hidden
-    row = jnp.zeros(obs.shape[1], obs.dtype).at[-1].set(params.hidden_cs[state.target])
+    own_row, hidden_cs = params.target_row[state.target], params.hidden_cs[state.target]
+
+    def vocab(args):  # a vocabulary target's CS column replaces the 22 targets' (vocab_targets)
+        obs, own_row, hidden_cs = args
+        is_vocab, vt = state.vtarget >= 0, jnp.maximum(state.vtarget, 0)
+        return (obs.at[:, -1].set(jnp.where(is_vocab, params.row_cos_t[vt], obs[:, -1])),
+                jnp.where(is_vocab, vt, own_row), jnp.where(is_vocab, params.row_hidden_cs[vt], hidden_cs))
+
+    obs, own_row, hidden_cs = _with_vocab(params, vocab, (obs, own_row, hidden_cs))
+    own = (jnp.arange(obs.shape[0]) == own_row) & state.hidden
+    row = jnp.zeros(obs.shape[1], obs.dtype).at[-1].set(hidden_cs)
     obs = jnp.where(own[:, None], row, obs)
 
     def shuffled(obs):  # a select per episode: one that is not shuffled sees its rows to the bit
@@ -303,12 +367,21 @@ def target_visible(params: EnvParams, pose, target):
     return (params.bank.success[pose] >> target) & 1 == 1
 
 
+def sought_visible(params: EnvParams, state: EnvState):
+    """Whether the episode's target is in view: the 22 targets' success test, or a vocabulary target's detection
+    (the same test at the default 1.5 m, which vocab_targets requires)."""
+    vt = jnp.maximum(state.vtarget, 0)
+    return _with_vocab(params, lambda seen: jnp.where(state.vtarget >= 0, params.row_slot[state.pose, vt] <
+                                                      params.slot_feat.shape[1] - 1, seen),
+                       target_visible(params, state.pose, state.target))
+
+
 def start_state(params: EnvParams, scene, slot, pos, rot, max_steps):
     pose = params.bank.pose_offset[scene] + pose_index(pos, rot, 0)
     return EnvState(pose=pose, scene=scene, slot=slot, target=params.bank.target_id[scene, slot],
                     t=jnp.zeros((), jnp.int32), max_steps=jnp.asarray(max_steps, jnp.int32),
                     cs_max=jnp.zeros((), jnp.float32), L=params.bank.L[pose, slot], rewarded=jnp.zeros((), jnp.uint32),
-                    hidden=jnp.zeros((), bool), shuffle=jnp.zeros((), jnp.int32))
+                    hidden=jnp.zeros((), bool), shuffle=jnp.zeros((), jnp.int32), vtarget=-jnp.ones((), jnp.int32))
 
 
 def uniform_index(word, n):
@@ -378,7 +451,15 @@ def reset_from_words(cfg: EnvConfig, params: EnvParams, w):
     n = cfg.num_rows
     perm = uniform_index(_mix32(w[2] ^ w[3] ^ jnp.uint32(0x9E3779B9)), len(row_units(n)) * n)
     shuffle = jnp.where(shuffled, 1 + perm.astype(jnp.int32), 0)
-    state = start_state(params, scene, slot, pos, rot, cfg.max_steps).replace(hidden=hidden, shuffle=shuffle)
+    # a vocabulary target instead of the slot's (vocab_targets), from two more hashes of the words: at share 0 the
+    # rest of the draw is what it was
+    count = params.vocab_count[scene]
+    vocab = _drawn_with(_mix32(w[0] ^ w[1] ^ jnp.uint32(0x85EBCA6B)), params.vocab_targets) & (count > 0)
+    vrow = params.vocab_rows[scene, uniform_index(_mix32(w[1] ^ w[2] ^ jnp.uint32(0xC2B2AE35)), count)]
+    state = start_state(params, scene, slot, pos, rot, cfg.max_steps)
+    # L is unknown for a vocabulary target (no shortest paths are compiled for it): 0, so its train_SPL counts 0
+    state = state.replace(hidden=hidden, shuffle=shuffle, vtarget=jnp.where(vocab, vrow, -1),
+                          L=jnp.where(vocab, 0, state.L))
     return state, observe_state(cfg, params, state)
 
 
@@ -386,7 +467,7 @@ def transition(cfg: EnvConfig, params: EnvParams, state: EnvState, action):
     """One action without reset: (next state, reward, terminated, truncated, success). Algorithm 1 of the paper."""
     nxt = params.bank.next_pose[state.pose, action]
     is_done = action == DONE
-    success = is_done & target_visible(params, state.pose, state.target)
+    success = is_done & sought_visible(params, state)
     gain, value, after = (cfg.partial or semantic_reward)(params, state, nxt)
     gain = gain & params.partial_reward & (params.hidden_partial_reward | ~state.hidden)
     reward = jnp.where(is_done, jnp.where(success, SUCCESS_REWARD, params.failed_done_reward),

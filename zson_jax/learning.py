@@ -75,16 +75,18 @@ class HParams:
     shuffle_rows: jax.Array  # () share of training episodes whose input rows are permuted (env.observe_state)
     hidden_partial_reward: jax.Array  # () bool: the partial reward in the hidden episodes (env.transition)
     failed_done_reward: jax.Array  # () the reward of a Done without the target in view (env.transition)
+    vocab_targets: jax.Array  # () share of training episodes whose target is a vocabulary class (env.reset)
 
     @classmethod
     def make(cls, lr=7e-4, entropy_coef=0.01, value_coef=0.5, gamma=0.99, gae_tau=1.0, partial_reward_scale=1.0,
              partial_reward=True, hide_target=0.0, lr_final_scale=1.0, lr_decay_episodes=900_000, entropy_floor=0.0,
-             entropy_floor_coef=0.1, shuffle_rows=0.0, hidden_partial_reward=True, failed_done_reward=0.0):
+             entropy_floor_coef=0.1, shuffle_rows=0.0, hidden_partial_reward=True, failed_done_reward=0.0,
+             vocab_targets=0.0):
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(f(lr), f(entropy_coef), f(value_coef), f(gamma), f(gae_tau), f(partial_reward_scale),
                    jnp.asarray(partial_reward, bool), f(hide_target), f(lr_final_scale), f(lr_decay_episodes),
                    f(entropy_floor), f(entropy_floor_coef), f(shuffle_rows),
-                   jnp.asarray(hidden_partial_reward, bool), f(failed_done_reward))
+                   jnp.asarray(hidden_partial_reward, bool), f(failed_done_reward), f(vocab_targets))
 
     def lr_at(self, episodes: jax.Array) -> jax.Array:
         """The learning rate after `episodes` training episodes: lr, falling linearly to lr x lr_final_scale at
@@ -97,7 +99,7 @@ class HParams:
         return env_params.replace(partial_reward_scale=self.partial_reward_scale,
                                   partial_reward=self.partial_reward, hide_target=self.hide_target,
                                   hidden_partial_reward=self.hidden_partial_reward, shuffle_rows=self.shuffle_rows,
-                                  failed_done_reward=self.failed_done_reward)
+                                  failed_done_reward=self.failed_done_reward, vocab_targets=self.vocab_targets)
 
 
 @struct.dataclass

@@ -205,9 +205,11 @@ class Checkpoints:
 
 # Fields added to the checkpointed state since runs were recorded (paths in its state dict), each restored from
 # the template where a checkpoint lacks it: env_state.hidden (hide_target), False in every run before it;
-# env_state.shuffle (shuffle_rows), 0 in every run before it; the runner's episode count (the learning-rate
-# schedule's clock), then set from the host's count.
-ADDED_FIELDS = (("runner", "env_state", "hidden"), ("runner", "env_state", "shuffle"), ("runner", "episodes"))
+# env_state.shuffle (shuffle_rows), 0 in every run before it; env_state.vtarget (vocab_targets), -1 in every run
+# before it; the runner's episode count (the learning-rate schedule's clock), then set from the host's count.
+ADDED_FIELDS = (("runner", "env_state", "hidden"), ("runner", "env_state", "shuffle"),
+                ("runner", "env_state", "vtarget"), ("runner", "episodes"))
+ADDED_FILL = {("runner", "env_state", "vtarget"): -1}  # where the template is abstract; the others' is 0
 
 
 def _shapes(tree) -> dict:
@@ -235,7 +237,7 @@ def _first_difference(saved: dict, want: dict) -> str | None:
 
 def _fields(tree: dict, paths, template: dict | None = None) -> dict:
     """`tree` (nested dicts, copied along the paths) without the leaves at `paths`, or with the template's there
-    (zeros where the template is abstract: the added fields' values before they existed, ADDED_FIELDS)."""
+    (ADDED_FILL's value or 0 where the template is abstract: the added fields' values before they existed)."""
     out = dict(tree)
     for path in paths:
         node, src = out, template
@@ -246,7 +248,8 @@ def _fields(tree: dict, paths, template: dict | None = None) -> dict:
             node.pop(path[-1], None)
         else:
             x = src[path[-1]]
-            node[path[-1]] = np.zeros(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct) else x
+            abstract = isinstance(x, jax.ShapeDtypeStruct)
+            node[path[-1]] = np.full(x.shape, ADDED_FILL.get(tuple(path), 0), x.dtype) if abstract else x
     return out
 
 
