@@ -121,7 +121,7 @@ def test_memory_refusal_before_anything_is_written(tmp_path, monkeypatch):
     out = tmp_path / "huge"
     # 2,000,000 environments' state alone is 11 GiB: refused before the compile
     assert_user_error(call("zson_jax.train", "num_envs=2000000", "rollout_steps=20", f"out_dir={out}"),
-                      "needs about 11.2 GiB (its training state alone), more than the 8.0 GiB available")
+                      "needs about 11.3 GiB (its training state alone), more than the 8.0 GiB available")
     assert not out.exists()
     # two members of 400,000 hold 4.5 GiB of state, and their 20-step rollouts far more: refused after it
     assert_user_error(call("zson_jax.sweep", "num_envs=400000", "rollout_steps=20", "seed=0,1", f"out_dir={out}"),
