@@ -284,15 +284,17 @@ def visible_cs_max(params: EnvParams, pose, target, hidden=False):
     return jnp.where(hidden, params.cs_max_hidden[pose, target], params.cs_max[pose, target])
 
 
-def _row_visible(params: EnvParams, pose):
-    """(num_rows,) bool: each kept row's class is detected from the pose."""
-    return params.row_slot[pose] < params.slot_feat.shape[1] - 1
+def _row_visible(params: EnvParams, pose, row=None):
+    """(num_rows,) bool: each kept row's class is detected from the pose (or one row's, `row`): its detection
+    slot is not K, the empty one."""
+    slot = params.row_slot[pose] if row is None else params.row_slot[pose, row]
+    return slot < params.slot_feat.shape[1] - 1
 
 
 def _with_vocab(params: EnvParams, fn, x):
     """fn(x) where the run has vocabulary targets, else x: a branch on the run's share, so that a run without
-    them pays nothing (with the selects alone the environment ran 1.8x slower, training at 16 x 5 13%); in a
-    sweep, whose shares are batched, it becomes a select of both sides."""
+    them pays nothing (docs/performance.md, "Environment: the observation kernel"); in a sweep, whose shares are
+    batched, it becomes a select of both sides."""
     return jax.lax.cond(params.vocab_targets > 0, fn, lambda x: x, x)
 
 
@@ -371,8 +373,7 @@ def sought_visible(params: EnvParams, state: EnvState):
     """Whether the episode's target is in view: the 22 targets' success test, or a vocabulary target's detection
     (the same test at the default 1.5 m, which vocab_targets requires)."""
     vt = jnp.maximum(state.vtarget, 0)
-    return _with_vocab(params, lambda seen: jnp.where(state.vtarget >= 0, params.row_slot[state.pose, vt] <
-                                                      params.slot_feat.shape[1] - 1, seen),
+    return _with_vocab(params, lambda seen: jnp.where(state.vtarget >= 0, _row_visible(params, state.pose, vt), seen),
                        target_visible(params, state.pose, state.target))
 
 
