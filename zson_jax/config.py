@@ -28,7 +28,7 @@ class TrainConfig:
     hidden_partial_reward: bool = True  # the partial reward in those episodes (false: step penalty and success only)
     failed_done_reward: float = 0.0  # the reward of a Done without the target in view (Algorithm 1: 0; beyond the paper)
     shuffle_rows: float = 0.0  # share of training episodes whose detection rows are permuted (SSNet; beyond the paper)
-    vocab_targets: float = 0.0  # share of training episodes whose target is a vocabulary class, not one of the 22 (SSNet; beyond the paper)
+    vocab_targets: float = 0.0  # share of training episodes seeking a vocabulary class beyond the 22 targets (SSNet; beyond the paper)
     train_max_steps: int = 30  # actions per training episode at most (the paper's 30; evaluation keeps 100 / 200)
     holdout_val: bool = False  # train without the validation scenes, so that scenes=val measures rooms never trained in
     detect_distance: float = 1.5  # metres within which objects are detected (SPEC: 1.5; success stays 1.5 m)
