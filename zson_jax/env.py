@@ -454,13 +454,16 @@ def reset_from_words(cfg: EnvConfig, params: EnvParams, w):
     shuffle = jnp.where(shuffled, 1 + perm.astype(jnp.int32), 0)
     # a vocabulary target instead of the slot's (vocab_targets), from two more hashes of the words: at share 0 the
     # rest of the draw is what it was
-    count = params.vocab_count[scene]
-    vocab = _drawn_with(_mix32(w[0] ^ w[1] ^ jnp.uint32(0x85EBCA6B)), params.vocab_targets) & (count > 0)
-    vrow = params.vocab_rows[scene, uniform_index(_mix32(w[1] ^ w[2] ^ jnp.uint32(0xC2B2AE35)), count)]
+    def vocab(none):
+        count = params.vocab_count[scene]
+        drawn = _drawn_with(_mix32(w[0] ^ w[1] ^ jnp.uint32(0x85EBCA6B)), params.vocab_targets) & (count > 0)
+        return jnp.where(drawn, params.vocab_rows[scene, uniform_index(
+            _mix32(w[1] ^ w[2] ^ jnp.uint32(0xC2B2AE35)), count)], none)
+
+    vtarget = _with_vocab(params, vocab, -jnp.ones((), jnp.int32))
     state = start_state(params, scene, slot, pos, rot, cfg.max_steps)
     # L is unknown for a vocabulary target (no shortest paths are compiled for it): 0, so its train_SPL counts 0
-    state = state.replace(hidden=hidden, shuffle=shuffle, vtarget=jnp.where(vocab, vrow, -1),
-                          L=jnp.where(vocab, 0, state.L))
+    state = state.replace(hidden=hidden, shuffle=shuffle, vtarget=vtarget, L=jnp.where(vtarget >= 0, 0, state.L))
     return state, observe_state(cfg, params, state)
 
 
