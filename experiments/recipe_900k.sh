@@ -32,10 +32,11 @@
 #   r35: r27 with half the training episodes seeking a vocabulary class that is none of the 22 targets
 #        (vocab_targets=0.5: 77 more classes, so that the hidden episodes teach the stop without a target row
 #        on many more co-occurrences than the 18 or 14 seen targets offer)
+#   r36: r26 with vocab_targets=0.5 and no hidden episodes (r36 / r35 against r26 / r27: which part carries r35's gain)
 # Each study spells out its schedule and floor, so that it keeps its settings (and resumes) whatever the defaults.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25|r26|r27|r28|r29|r30|r31|r32|r33|r34|r35 [core] [runs_dir] [split]}
+study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25|r26|r27|r28|r29|r30|r31|r32|r33|r34|r35|r36 [core] [runs_dir] [split]}
 core=${2:-0}
 runs=${3:-runs}
 split=${4:-14_8}
@@ -60,7 +61,8 @@ case "$study" in
   r33) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true detect_distance=100 eval_every=50000" ;;
   r34) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true detect_distance=100 partial_reward_scale=0.1 eval_every=50000" ;;
   r35) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true vocab_targets=0.5 eval_every=50000" ;;
-  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27, r28, r29, r30, r31, r32, r33, r34, r35)" >&2; exit 2 ;;
+  r36) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true vocab_targets=0.5 eval_every=50000" ;;
+  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27, r28, r29, r30, r31, r32, r33, r34, r35, r36)" >&2; exit 2 ;;
 esac
 export XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 exec taskset -c "$core" "${PY:-.venv/bin/python}" -m zson_jax.sweep out_dir="$runs/recipe_${split}_$study" \
