@@ -33,7 +33,8 @@
 #        (vocab_targets=0.5: 77 more classes, so that the hidden episodes teach the stop without a target row
 #        on many more co-occurrences than the 18 or 14 seen targets offer)
 #   r36: r26 with vocab_targets=0.5 and no hidden episodes (r36 / r35 against r26 / r27: which part carries r35's gain)
-# Each study spells out its schedule and floor, so that it keeps its settings (and resumes) whatever the defaults.
+# Each study spells out its schedule, floor and SSNet shares (hide_target, vocab_targets: the default recipe's since
+# r35 became it), so that it keeps its settings (and resumes) whatever the defaults.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25|r26|r27|r28|r29|r30|r31|r32|r33|r34|r35|r36 [core] [runs_dir] [split]}
@@ -42,26 +43,26 @@ runs=${3:-runs}
 split=${4:-14_8}
 seeds=0,1,2
 case "$study" in
-  r9) extra="lr=3e-4 lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0" ;;
-  r10) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0" ;;
-  r11) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 eval_every=50000" ;;
-  r12) extra="lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0.5 eval_every=50000" ;;
-  r13) extra="lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0 shuffle_rows=1 eval_every=50000" ;;
-  r17) extra="lr_final_scale=0 lr_decay_episodes=900000 entropy_floor=0.5 eval_every=50000" ;;
-  r24) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false eval_every=50000" ;;
-  r25) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false eval_every=50000"
+  r9) extra="lr=3e-4 lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0 hide_target=0 vocab_targets=0" ;;
+  r10) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0 hide_target=0 vocab_targets=0" ;;
+  r11) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 eval_every=50000 hide_target=0 vocab_targets=0" ;;
+  r12) extra="lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0.5 eval_every=50000 hide_target=0 vocab_targets=0" ;;
+  r13) extra="lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0 shuffle_rows=1 eval_every=50000 hide_target=0 vocab_targets=0" ;;
+  r17) extra="lr_final_scale=0 lr_decay_episodes=900000 entropy_floor=0.5 eval_every=50000 hide_target=0 vocab_targets=0" ;;
+  r24) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false eval_every=50000 vocab_targets=0" ;;
+  r25) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false eval_every=50000 vocab_targets=0"
        seeds=3,4,5 ;;
-  r26) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true eval_every=50000" ;;
-  r27) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true eval_every=50000" ;;
-  r28) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true failed_done_reward=-1 eval_every=50000" ;;
-  r29) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true failed_done_reward=-1 eval_every=50000" ;;
-  r30) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true train_max_steps=100 eval_every=50000" ;;
-  r31) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true train_max_steps=100 eval_every=50000" ;;
-  r32) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true detect_distance=100 eval_every=50000" ;;
-  r33) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true detect_distance=100 eval_every=50000" ;;
-  r34) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true detect_distance=100 partial_reward_scale=0.1 eval_every=50000" ;;
+  r26) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true eval_every=50000 hide_target=0 vocab_targets=0" ;;
+  r27) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true eval_every=50000 vocab_targets=0" ;;
+  r28) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true failed_done_reward=-1 eval_every=50000 vocab_targets=0" ;;
+  r29) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true failed_done_reward=-1 eval_every=50000 hide_target=0 vocab_targets=0" ;;
+  r30) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true train_max_steps=100 eval_every=50000 vocab_targets=0" ;;
+  r31) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true train_max_steps=100 eval_every=50000 hide_target=0 vocab_targets=0" ;;
+  r32) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true detect_distance=100 eval_every=50000 hide_target=0 vocab_targets=0" ;;
+  r33) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true detect_distance=100 eval_every=50000 vocab_targets=0" ;;
+  r34) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true detect_distance=100 partial_reward_scale=0.1 eval_every=50000 hide_target=0 vocab_targets=0" ;;
   r35) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true vocab_targets=0.5 eval_every=50000" ;;
-  r36) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true vocab_targets=0.5 eval_every=50000" ;;
+  r36) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true vocab_targets=0.5 eval_every=50000 hide_target=0" ;;
   *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27, r28, r29, r30, r31, r32, r33, r34, r35, r36)" >&2; exit 2 ;;
 esac
 export XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"

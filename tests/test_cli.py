@@ -19,7 +19,8 @@ from zson_jax.timing import CPU_FEATURES, cpu_info
 
 # lr=7e-4 at a constant rate, no entropy floor, bfloat16 products: the defaults when the stored references were made
 TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=10",
-        "eval_episodes_per_room=2", "lr=7e-4", "lr_final_scale=1", "entropy_floor=0", "matmul_dtype=bfloat16"]
+        "eval_episodes_per_room=2", "lr=7e-4", "lr_final_scale=1", "entropy_floor=0", "matmul_dtype=bfloat16",
+        "hide_target=0", "vocab_targets=0"]
 # the paths the stored references were made with (what a run whose config.json lacks the keys takes)
 XLA_TINY = [*TINY, "attention=xla", "weight_grad=per_step"]
 
@@ -80,12 +81,14 @@ def assert_user_error(r, msg):
     (["weight_grad=once"], "weight_grad='once': must be one of hoisted, per_step"),
     (["hide_target=1.5"], "hide_target=1.5: a share of the training episodes, from 0 to 1"),
     (["hide_target=0.5", "model=mjolnir"], "hide_target is SSNet's (its rows input and partial reward); model=mjolnir"),
-    (["hidden_partial_reward=false"],
+    (["hide_target=0", "hidden_partial_reward=false"],
      "hidden_partial_reward=false acts only in the episodes that hide_target hides; hide_target=0"),
     (["shuffle_rows=2"], "shuffle_rows=2.0: a share of the training episodes, from 0 to 1"),
     (["vocab_targets=-0.5"], "vocab_targets=-0.5: a share of the training episodes, from 0 to 1"),
     (["vocab_targets=0.5", "detect_distance=100"], "vocab_targets judges a vocabulary target's success by its "
-     "detection, which is the success test only at detect_distance=1.5; detect_distance=100.0"),
+     "detection, which is the success test only at detect_distance=1.5; detect_distance=100.0 (vocab_targets=0 "
+     "turns them off)"),
+    (["detect_distance=100"], "detect_distance=100.0 (vocab_targets=0 turns them off)"),  # the default's share
     (["failed_done_reward=0.5"], "failed_done_reward=0.5: a penalty, at most 0"),
     (["failed_done_reward=nan"], "failed_done_reward=nan: a penalty, at most 0"),
     (["shuffle_rows=1", "model=zs_baseline"], "shuffle_rows is SSNet's (its rows input); model=zs_baseline"),
@@ -99,6 +102,23 @@ def assert_user_error(r, msg):
 ])
 def test_train_bad_input(args, msg):
     assert_user_error(call("zson_jax.train", *args), msg)
+
+
+def test_ssnet_recipe_keys_are_neutral_where_they_cannot_act():
+    """The default recipe's SSNet-only shares (hide_target, vocab_targets) are 0 for another model and
+    hidden_partial_reward true where nothing is hidden, unless given, so that config.json says what ran; a value
+    given stays and a contradiction is still refused (test_train_bad_input)."""
+    from zson_jax.config import TrainConfig, parse_overrides
+
+    recipe = lambda c: (c.hide_target, c.hidden_partial_reward, c.vocab_targets, c.shuffle_rows)  # noqa: E731
+    assert recipe(parse_overrides(TrainConfig, [])) == (0.25, False, 0.5, 0.0)
+    assert recipe(parse_overrides(TrainConfig, ["preset=paper"])) == recipe(TrainConfig())
+    assert recipe(parse_overrides(TrainConfig, ["preset=quick"])) == (0.0, True, 0.0, 0.0)  # r11's recipe
+    for model in ("zs_baseline", "mjolnir"):
+        assert recipe(parse_overrides(TrainConfig, [f"model={model}"])) == (0.0, True, 0.0, 0.0)
+    assert recipe(parse_overrides(TrainConfig, ["hide_target=0"])) == (0.0, True, 0.5, 0.0)
+    assert recipe(parse_overrides(TrainConfig, ["hide_target=0.5", "hidden_partial_reward=true"])) == \
+        (0.5, True, 0.5, 0.0)
 
 
 def test_a_key_given_twice_takes_its_last_value():

@@ -22,7 +22,8 @@ CLI_SCRIPT = textwrap.dedent("""
     assert len(jax.devices()) == 2, jax.devices()
     from zson_jax import train
     TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=10",
-            "eval_episodes_per_room=2", "lr=7e-4", "lr_final_scale=1", "entropy_floor=0", "matmul_dtype=bfloat16"]
+            "eval_episodes_per_room=2", "lr=7e-4", "lr_final_scale=1", "entropy_floor=0", "matmul_dtype=bfloat16",
+            "hide_target=0", "vocab_targets=0"]
     out = Path(sys.argv[1])
     def call(*args):
         o, e = io.StringIO(), io.StringIO()

@@ -24,17 +24,18 @@ class TrainConfig:
     weight_grad: str = "hoisted"  # the LSTM kernel's gradient: one product per update, or per_step (runs before it); float32 rounding apart
     partial_reward: bool = True  # the semantic reward for seeing objects similar to the target (false: ablation)
     partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
-    hide_target: float = 0.0  # share of training episodes whose target's own row is hidden (SSNet; beyond the paper)
-    hidden_partial_reward: bool = True  # the partial reward in those episodes (false: step penalty and success only)
+    hide_target: float = 0.25  # share of training episodes whose target's own row is hidden (SSNet; beyond the paper)
+    hidden_partial_reward: bool = False  # the partial reward in those episodes (false: step penalty and success only)
     failed_done_reward: float = 0.0  # the reward of a Done without the target in view (Algorithm 1: 0; beyond the paper)
     shuffle_rows: float = 0.0  # share of training episodes whose detection rows are permuted (SSNet; beyond the paper)
-    vocab_targets: float = 0.0  # share of training episodes seeking a vocabulary class beyond the 22 targets (SSNet; beyond the paper)
+    vocab_targets: float = 0.5  # share of training episodes seeking a vocabulary class beyond the 22 targets (SSNet; beyond the paper)
     train_max_steps: int = 30  # actions per training episode at most (the paper's 30; evaluation keeps 100 / 200)
     holdout_val: bool = False  # train without the validation scenes, so that scenes=val measures rooms never trained in
     detect_distance: float = 1.5  # metres within which objects are detected (SPEC: 1.5; success stays 1.5 m)
     seed: int = 0  # fixes parameters, episodes and sampled actions
-    # the recipe (docs/training.md, "Choosing the recipe"): 16 environments x 5 steps, lr 1e-3 falling to 1e-4
-    # over the first 300,000 episodes, an entropy floor of 0.5 nats (study r11, chosen on the validation scenes)
+    # the recipe (docs/training.md, "Choosing the recipe"; study r35, chosen on the validation scenes): 16
+    # environments x 5 steps, lr 1e-3 falling to 1e-4 over the first 300,000 episodes, an entropy floor of 0.5 nats,
+    # and SSNet's hide_target=0.25 hidden_partial_reward=false vocab_targets=0.5 above (other models: 0, true, 0)
     num_envs: int = 16  # environments stepped together (one synchronous A2C batch)
     rollout_steps: int = 5  # steps per environment between updates
     total_episodes: int = 900_000  # the paper's budget
@@ -68,9 +69,11 @@ class TrainConfig:
 
 PRESETS: dict[str, dict[str, Any]] = {
     # A short real run (see README): 16 environments x 5 steps make the most updates per second, and at this
-    # budget learning is bound by updates; seeds 0, 1 and 2 all take off within it (docs/training.md).
+    # budget learning is bound by updates; seeds 0, 1 and 2 all take off within it (docs/training.md). Without
+    # the hidden and vocabulary episodes (r11's recipe): with them 25,000 episodes leave unseen targets below
+    # random actions' SR, a phase such runs leave by 100,000 (docs/training.md, "Choosing the recipe").
     "quick": {"num_envs": 16, "rollout_steps": 5, "total_episodes": 25_000, "lr": 1e-3,
-              "eval_episodes_per_room": 100, "checkpoint_every": 500},
+              "eval_episodes_per_room": 100, "checkpoint_every": 500, "hide_target": 0.0, "vocab_targets": 0.0},
     # The recipe at the paper's budget, with an evaluation every 100,000 episodes (the paper's Fig. 4).
     "paper": {"num_envs": 16, "rollout_steps": 5, "total_episodes": 900_000, "lr": 1e-3, "lr_final_scale": 0.1,
               "lr_decay_episodes": 300_000, "entropy_floor": 0.5, "eval_every": 100_000},
@@ -157,9 +160,27 @@ def parse_overrides(cls, argv: list[str]):
             tname = t if isinstance(t, str) else t.__name__
             raise UserError(f"{k}={v!r}: expected a value of type {tname}")
     cfg = OmegaConf.to_object(base)
+    neutral_where_unused(cfg, set(pairs) | set(PRESETS.get(preset, {})))
     resolve_matmul_dtype(cfg)
     validate(cfg)
     return cfg
+
+
+# SSNet's recipe keys (they act on its detection rows) and the values with which they do nothing
+SSNET_ONLY = {"hide_target": 0.0, "shuffle_rows": 0.0, "vocab_targets": 0.0}
+
+
+def neutral_where_unused(cfg, given: set[str]):
+    """The recipe's SSNet-only defaults made neutral where they cannot act, so that config.json says what ran: for
+    another model, and hidden_partial_reward where no episode is hidden. A value given on the command line (or
+    by the preset) stays, so that a contradiction is still refused by validate."""
+    if getattr(cfg, "model", "ssnet") != "ssnet":
+        for k, v in SSNET_ONLY.items():
+            if hasattr(cfg, k) and k not in given:
+                setattr(cfg, k, v)
+    if getattr(cfg, "hide_target", None) == 0.0 and hasattr(cfg, "hidden_partial_reward") \
+            and "hidden_partial_reward" not in given:
+        cfg.hidden_partial_reward = True
 
 
 def resolve_matmul_dtype(cfg):
@@ -245,7 +266,8 @@ def validate(cfg):
             raise UserError(f"{k} is SSNet's ({what}); model={cfg.model}")
     if getattr(cfg, "vocab_targets", 0.0) > 0.0 and getattr(cfg, "detect_distance", 1.5) != 1.5:
         raise UserError(f"vocab_targets judges a vocabulary target's success by its detection, which is the success "
-                        f"test only at detect_distance=1.5; detect_distance={cfg.detect_distance}")
+                        f"test only at detect_distance=1.5; detect_distance={cfg.detect_distance} (vocab_targets=0 "
+                        f"turns them off)")
     if not getattr(cfg, "failed_done_reward", 0.0) <= 0.0:
         raise UserError(f"failed_done_reward={cfg.failed_done_reward}: a penalty, at most 0 (a reward for failing "
                         f"would teach Done everywhere)")

@@ -6,7 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=${PY:-.venv/bin/python}
-TINY="split=18_4 num_envs=4 rollout_steps=5 updates_per_call=2 checkpoint_every=2 eval_episodes_per_room=2 total_episodes=100 lr_final_scale=1 entropy_floor=0 matmul_dtype=bfloat16"
+TINY="split=18_4 num_envs=4 rollout_steps=5 updates_per_call=2 checkpoint_every=2 eval_episodes_per_room=2 total_episodes=100 lr_final_scale=1 entropy_floor=0 matmul_dtype=bfloat16 hide_target=0 vocab_targets=0"
 TMP=$(mktemp -d)
 OUT=${OUT:-tests/data/sweep_reference}
 rm -rf "$OUT"
