@@ -248,7 +248,7 @@ def test_ssnet_ablation_matches_reference(tmp_path):
     args = [f"{k}={str(saved[k]).lower() if isinstance(saved[k], bool) else saved[k]}"
             for k in ("split", "self_attention", "partial_reward", "matmul_dtype", "num_envs", "rollout_steps",
                       "updates_per_call", "checkpoint_every", "eval_episodes_per_room", "total_episodes", "lr",
-                      "weight_grad", "lr_final_scale", "entropy_floor")]
+                      "weight_grad", "lr_final_scale", "entropy_floor", "hide_target", "vocab_targets")]
     r = call("zson_jax.train", *args, f"out_dir={d}")
     assert r.returncode == 0, r.stderr[-3000:]
     assert_matches_reference(d, "ssnet_reference_sa_off")
