@@ -17,7 +17,8 @@ import pytest
 from zson_jax.config import from_saved
 from zson_jax.timing import CPU_FEATURES, cpu_info
 
-# lr=7e-4 at a constant rate, no entropy floor, bfloat16 products: the defaults when the stored references were made
+# lr=7e-4 at a constant rate, no entropy floor, bfloat16 products, no hidden or vocabulary episodes: the defaults
+# when the stored references were made
 TINY = ["split=18_4", "num_envs=4", "rollout_steps=5", "updates_per_call=2", "checkpoint_every=10",
         "eval_episodes_per_room=2", "lr=7e-4", "lr_final_scale=1", "entropy_floor=0", "matmul_dtype=bfloat16",
         "hide_target=0", "vocab_targets=0"]
