@@ -42,27 +42,32 @@ core=${2:-0}
 runs=${3:-runs}
 split=${4:-14_8}
 seeds=0,1,2
+# building blocks: r11's schedule and floor, evaluations every 50,000, no SSNet shares, r24's hidden episodes
+r11="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5"
+e50="eval_every=50000"
+plain="hide_target=0 vocab_targets=0"
+hidden="hide_target=0.25 hidden_partial_reward=false"
 case "$study" in
-  r9) extra="lr=3e-4 lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0 hide_target=0 vocab_targets=0" ;;
-  r10) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0 hide_target=0 vocab_targets=0" ;;
-  r11) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 eval_every=50000 hide_target=0 vocab_targets=0" ;;
-  r12) extra="lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0.5 eval_every=50000 hide_target=0 vocab_targets=0" ;;
-  r13) extra="lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0 shuffle_rows=1 eval_every=50000 hide_target=0 vocab_targets=0" ;;
-  r17) extra="lr_final_scale=0 lr_decay_episodes=900000 entropy_floor=0.5 eval_every=50000 hide_target=0 vocab_targets=0" ;;
-  r24) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false eval_every=50000 vocab_targets=0" ;;
-  r25) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false eval_every=50000 vocab_targets=0"
+  r9) extra="lr=3e-4 lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0 $plain" ;;
+  r10) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0 $plain" ;;
+  r11) extra="$r11 $e50 $plain" ;;
+  r12) extra="lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0.5 $e50 $plain" ;;
+  r13) extra="lr_final_scale=1 lr_decay_episodes=900000 entropy_floor=0 shuffle_rows=1 $e50 $plain" ;;
+  r17) extra="lr_final_scale=0 lr_decay_episodes=900000 entropy_floor=0.5 $e50 $plain" ;;
+  r24) extra="$r11 $hidden $e50 vocab_targets=0" ;;
+  r25) extra="$r11 $hidden $e50 vocab_targets=0"
        seeds=3,4,5 ;;
-  r26) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true eval_every=50000 hide_target=0 vocab_targets=0" ;;
-  r27) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true eval_every=50000 vocab_targets=0" ;;
-  r28) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true failed_done_reward=-1 eval_every=50000 vocab_targets=0" ;;
-  r29) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true failed_done_reward=-1 eval_every=50000 hide_target=0 vocab_targets=0" ;;
-  r30) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true train_max_steps=100 eval_every=50000 vocab_targets=0" ;;
-  r31) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true train_max_steps=100 eval_every=50000 hide_target=0 vocab_targets=0" ;;
-  r32) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true detect_distance=100 eval_every=50000 hide_target=0 vocab_targets=0" ;;
-  r33) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true detect_distance=100 eval_every=50000 vocab_targets=0" ;;
-  r34) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true detect_distance=100 partial_reward_scale=0.1 eval_every=50000 hide_target=0 vocab_targets=0" ;;
-  r35) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 hide_target=0.25 hidden_partial_reward=false holdout_val=true vocab_targets=0.5 eval_every=50000" ;;
-  r36) extra="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 holdout_val=true vocab_targets=0.5 eval_every=50000 hide_target=0" ;;
+  r26) extra="$r11 holdout_val=true $e50 $plain" ;;
+  r27) extra="$r11 $hidden holdout_val=true $e50 vocab_targets=0" ;;
+  r28) extra="$r11 $hidden holdout_val=true failed_done_reward=-1 $e50 vocab_targets=0" ;;
+  r29) extra="$r11 holdout_val=true failed_done_reward=-1 $e50 $plain" ;;
+  r30) extra="$r11 $hidden holdout_val=true train_max_steps=100 $e50 vocab_targets=0" ;;
+  r31) extra="$r11 holdout_val=true train_max_steps=100 $e50 $plain" ;;
+  r32) extra="$r11 holdout_val=true detect_distance=100 $e50 $plain" ;;
+  r33) extra="$r11 $hidden holdout_val=true detect_distance=100 $e50 vocab_targets=0" ;;
+  r34) extra="$r11 holdout_val=true detect_distance=100 partial_reward_scale=0.1 $e50 $plain" ;;
+  r35) extra="$r11 $hidden holdout_val=true vocab_targets=0.5 $e50" ;;
+  r36) extra="$r11 holdout_val=true vocab_targets=0.5 $e50 hide_target=0" ;;
   *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27, r28, r29, r30, r31, r32, r33, r34, r35, r36)" >&2; exit 2 ;;
 esac
 export XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
