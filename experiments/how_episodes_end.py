@@ -3,7 +3,8 @@
 how often that Done succeeds) by the largest cosine similarity to the target among the objects in view when
 Done is taken, then per target class its SR, how often it takes Done, how often the episode passes a pose from
 which the target is in view (a success pose) and how often those episodes succeed, the mean steps taken in
-view of it there, and how often a random walk that never takes Done passes such a pose in the same episodes.
+view of it there, how often a random walk that never takes Done passes such a pose in the same episodes, the
+mean actions taken, and how often the random walk passes one within the policy's own number of actions.
 Writes nothing (the recipe study's questions: does the policy fail on unseen targets by stopping in the wrong
 place, by never stopping, or by never coming where the target is?)."""
 
@@ -72,6 +73,8 @@ def analyse(run_dir: Path, scenes="val", per_room=250, checkpoint=-1) -> str:
         ex.env_params, jnp.asarray(tr["pose"]), state.target)) & (np.arange(len(tr["pose"]))[:, None] < n)
     passed, in_view = seeing.any(0), seeing.sum(0)
     walk = random_walk_passes(ex.env_params.bank, np.asarray(state.pose), target, eps["max_steps"], cfg.eval_seed)
+    # the same walk cut at each episode's own length: a search too short, or one worse step for step than chance?
+    walk_n = random_walk_passes(ex.env_params.bank, np.asarray(state.pose), target, np.asarray(n), cfg.eval_seed)
     out = [f"{run_dir} (checkpoint {step}), {scenes} scenes, {per_room} episodes per room type and group", "",
            "| group | largest cosine in view at Done | Done episodes | of all | success of these |", "|---|---|---|---|---|"]
     for g, group in enumerate(EV.GROUPS):
@@ -84,7 +87,8 @@ def analyse(run_dir: Path, scenes="val", per_room=250, checkpoint=-1) -> str:
                            f"{100 * s[k].mean():.1f}% |")
         out.append(f"| {group} | no Done (the step limit) | {(m & ~done).sum()} | {100 * (m & ~done).sum() / m.sum():.1f}% | - |")
     out += ["", "| target | group | episodes | SR | ends with Done | passes a pose seeing it | SR of those | steps in "
-            "view of it there | a random walk passes one |", "|---|---|---|---|---|---|---|---|---|"]
+            "view of it there | a random walk passes one | actions | a random walk of as many actions passes one |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for g, group in enumerate(EV.GROUPS):
         m = eps["group"] == g
         for t in [*np.unique(target[m]), None]:
@@ -93,7 +97,7 @@ def analyse(run_dir: Path, scenes="val", per_room=250, checkpoint=-1) -> str:
             seen_there = (f"{100 * s[p].mean():.1f}% | {in_view[p].mean():.1f}" if p.any() else "- | -")
             out.append(f"| {TARGETS[t] if t is not None else 'all'} | {group} | {k.sum()} | {100 * s[k].mean():.1f}% | "
                        f"{100 * done[k].mean():.1f}% | {100 * p.mean() / k.mean():.1f}% | {seen_there} | "
-                       f"{100 * walk[k].mean():.1f}% |")
+                       f"{100 * walk[k].mean():.1f}% | {n[k].mean():.1f} | {100 * walk_n[k].mean():.1f}% |")
     return "\n".join(out)
 
 

@@ -97,6 +97,10 @@ def assert_user_error(r, msg):
     (["rollout_steps=10", "train_max_steps=8"], "rollout_steps=10: must not exceed the training episode limit "
      "train_max_steps=8"),
     (["train_max_steps=0"], "train_max_steps=0: must be positive"),
+    (["hidden_max_steps=-1"], "hidden_max_steps=-1: must not be negative (0: train_max_steps)"),
+    (["hidden_max_steps=3"], "rollout_steps=5: must not exceed the hidden episodes' limit hidden_max_steps=3"),
+    (["hide_target=0", "hidden_max_steps=100"],
+     "hidden_max_steps=100 acts only in the episodes that hide_target hides; hide_target=0"),
     (["detect_distance=0"], "detect_distance=0.0: metres, must be positive and finite"),
     (["detect_distance=inf"], "detect_distance=inf: metres, must be positive and finite"),
     (["out_dir=/proc/zson"], "is not writable"),
@@ -110,9 +114,13 @@ def test_ssnet_recipe_keys_are_neutral_where_they_cannot_act():
     hidden_partial_reward true where nothing is hidden, unless given, so that config.json says what ran; a value
     given stays and a contradiction is still refused (test_train_bad_input)."""
     from zson_jax.config import TrainConfig, parse_overrides
+    from zson_jax.errors import UserError
 
     recipe = lambda c: (c.hide_target, c.hidden_partial_reward, c.vocab_targets, c.shuffle_rows)  # noqa: E731
     assert recipe(parse_overrides(TrainConfig, [])) == (0.25, False, 0.5, 0.0)
+    assert parse_overrides(TrainConfig, ["hidden_max_steps=100"]).hidden_max_steps == 100
+    with pytest.raises(UserError, match="hidden_max_steps=100 acts only in the episodes that hide_target hides"):
+        parse_overrides(TrainConfig, ["hidden_max_steps=100", "model=mjolnir"])  # given, so kept and refused
     assert recipe(parse_overrides(TrainConfig, ["preset=paper"])) == recipe(TrainConfig())
     assert recipe(parse_overrides(TrainConfig, ["preset=quick"])) == (0.0, True, 0.0, 0.0)  # r11's recipe
     for model in ("zs_baseline", "mjolnir"):

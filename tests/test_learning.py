@@ -341,12 +341,13 @@ def test_traced_settings_reach_the_environment_and_the_config(small):
 
 
 def test_train_max_steps_is_the_training_environments_limit():
-    """train_max_steps reaches the environment's static limit (the env's truncation at max_steps: test_env), and
-    the evaluation episodes keep their own 100 / 200."""
+    """train_max_steps and hidden_max_steps reach the environment's static limits (the env's truncation at
+    max_steps: test_env; the hidden episodes' draw: test_properties), and the evaluation episodes keep their own
+    100 / 200."""
     from zson_jax.config import TrainConfig
     from zson_jax.run import Experiment
 
-    ex = Experiment(TrainConfig(split="18_4", num_envs=4, rollout_steps=5, train_max_steps=12))
-    assert ex.env_cfg.max_steps == 12 and ex.static.env.max_steps == 12
+    ex = Experiment(TrainConfig(split="18_4", num_envs=4, rollout_steps=5, train_max_steps=12, hidden_max_steps=40))
+    assert ex.env_cfg.max_steps == 12 and ex.static.env.max_steps == 12 and ex.static.env.hidden_max_steps == 40
     assert set(np.unique(np.asarray(ex.episodes(per_room=2)["max_steps"]))) == {100, 200}
     assert Experiment(TrainConfig(split="18_4", num_envs=4, rollout_steps=5)).env_cfg.max_steps == 30

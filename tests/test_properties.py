@@ -125,7 +125,8 @@ def test_hidden_target_episodes(world, seed, actions, partial):
 
 def test_hide_target_share_leaves_the_draws_alone(world):
     """hide_target=p hides about a share p of the episodes, drawn from the reset words without new randomness:
-    every other field of the drawn episodes is what hide_target=0 draws."""
+    every other field of the drawn episodes is what hide_target=0 draws; hidden_max_steps changes the hidden
+    episodes' step limit alone."""
     b, p, *_ = world
     cfg = E.EnvConfig(num_rows=93, max_steps=MAX_STEPS)
     draw = jax.jit(jax.vmap(lambda p, w: E.reset_from_words(cfg, p, w)[0], in_axes=(None, 0)))
@@ -135,6 +136,13 @@ def test_hide_target_share_leaves_the_draws_alone(world):
     assert not plain.hidden.any() and 0.27 < some.hidden.mean() < 0.33
     for f in ("pose", "scene", "slot", "target", "t", "max_steps", "cs_max", "L", "rewarded"):
         np.testing.assert_array_equal(getattr(plain, f), getattr(some, f))
+    # hidden_max_steps gives the hidden episodes, and only them, their own limit; the rest of the draw is the same
+    longer = E.EnvConfig(num_rows=93, max_steps=MAX_STEPS, hidden_max_steps=3 * MAX_STEPS)
+    draw_longer = jax.jit(jax.vmap(lambda p, w: E.reset_from_words(longer, p, w)[0], in_axes=(None, 0)))
+    long = jax.device_get(draw_longer(p.replace(hide_target=jnp.float32(0.3)), words))
+    np.testing.assert_array_equal(long.max_steps, np.where(some.hidden, 3 * MAX_STEPS, MAX_STEPS))
+    for f in ("pose", "scene", "slot", "target", "t", "cs_max", "L", "rewarded", "hidden"):
+        np.testing.assert_array_equal(getattr(long, f), getattr(some, f))
 
 
 def test_row_permutations_are_permutations():

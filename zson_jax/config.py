@@ -30,6 +30,7 @@ class TrainConfig:
     shuffle_rows: float = 0.0  # share of training episodes whose detection rows are permuted (SSNet; beyond the paper)
     vocab_targets: float = 0.5  # share of training episodes seeking a vocabulary class beyond the 22 targets (SSNet; beyond the paper)
     train_max_steps: int = 30  # actions per training episode at most (the paper's 30; evaluation keeps 100 / 200)
+    hidden_max_steps: int = 0  # the same for an episode that hide_target hides (0: train_max_steps; beyond the paper)
     holdout_val: bool = False  # train without the validation scenes, so that scenes=val measures rooms never trained in
     detect_distance: float = 1.5  # metres within which objects are detected (SPEC: 1.5; success stays 1.5 m)
     seed: int = 0  # fixes parameters, episodes and sampled actions
@@ -86,7 +87,7 @@ LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "",
                    "hide_target": 0.0, "lr_final_scale": 1.0, "lr_decay_episodes": 900_000, "entropy_floor": 0.0,
                    "entropy_floor_coef": 0.1, "shuffle_rows": 0.0, "hidden_partial_reward": True,
                    "holdout_val": False, "failed_done_reward": 0.0, "train_max_steps": 30,
-                   "detect_distance": 1.5, "vocab_targets": 0.0}
+                   "detect_distance": 1.5, "vocab_targets": 0.0, "hidden_max_steps": 0}
 
 
 def from_saved(saved: dict) -> dict:
@@ -181,6 +182,9 @@ def neutral_where_unused(cfg, given: set[str]):
     if getattr(cfg, "hide_target", None) == 0.0 and hasattr(cfg, "hidden_partial_reward") \
             and "hidden_partial_reward" not in given:
         cfg.hidden_partial_reward = True
+    if getattr(cfg, "hide_target", None) == 0.0 and hasattr(cfg, "hidden_max_steps") \
+            and "hidden_max_steps" not in given:
+        cfg.hidden_max_steps = 0
 
 
 def resolve_matmul_dtype(cfg):
@@ -210,6 +214,12 @@ def validate(cfg):
     if hasattr(cfg, "rollout_steps") and cfg.rollout_steps > limit:
         raise UserError(f"rollout_steps={cfg.rollout_steps}: must not exceed the training episode limit "
                         f"train_max_steps={limit}")
+    hidden_limit = getattr(cfg, "hidden_max_steps", 0)
+    if hidden_limit < 0:
+        raise UserError(f"hidden_max_steps={hidden_limit}: must not be negative (0: train_max_steps)")
+    if hidden_limit and hasattr(cfg, "rollout_steps") and cfg.rollout_steps > hidden_limit:
+        raise UserError(f"rollout_steps={cfg.rollout_steps}: must not exceed the hidden episodes' limit "
+                        f"hidden_max_steps={hidden_limit}")
     if hasattr(cfg, "detect_distance") and not 0 < cfg.detect_distance < float("inf"):
         raise UserError(f"detect_distance={cfg.detect_distance}: metres, must be positive and finite")
     if hasattr(cfg, "lr") and not cfg.lr > 0:
@@ -273,6 +283,9 @@ def validate(cfg):
                         f"would teach Done everywhere)")
     if not getattr(cfg, "hidden_partial_reward", True) and getattr(cfg, "hide_target", 0.0) == 0.0:
         raise UserError("hidden_partial_reward=false acts only in the episodes that hide_target hides; hide_target=0")
+    if getattr(cfg, "hidden_max_steps", 0) and getattr(cfg, "hide_target", 0.0) == 0.0:
+        raise UserError(f"hidden_max_steps={cfg.hidden_max_steps} acts only in the episodes that hide_target hides; "
+                        f"hide_target=0")
     if hasattr(cfg, "weight_grad"):
         from zson_jax.learning import WEIGHT_GRADS
 

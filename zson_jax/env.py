@@ -47,6 +47,7 @@ class EnvConfig:
 
     num_rows: int  # detection rows after unseen removal (97, 93, 101, ...)
     max_steps: int = 30  # training episode limit
+    hidden_max_steps: int = 0  # the limit of a training episode whose target row is hidden (0: max_steps)
     observe: str = "auto"  # "kernel" (CPU, kernels.py), "xla", or "auto": the kernel where it is available
     observation: Callable | None = None  # (cfg, params, pose, target) -> what the agent sees (one environment)
     partial: Callable | None = None  # (params, state, next_pose) -> (gain, reward if gain, state after a gain)
@@ -461,7 +462,8 @@ def reset_from_words(cfg: EnvConfig, params: EnvParams, w):
             _mix32(w[1] ^ w[2] ^ jnp.uint32(0xC2B2AE35)), count)], none)
 
     vtarget = _with_vocab(params, vocab, -jnp.ones((), jnp.int32))
-    state = start_state(params, scene, slot, pos, rot, cfg.max_steps)
+    limit = jnp.where(hidden, cfg.hidden_max_steps, cfg.max_steps) if cfg.hidden_max_steps else cfg.max_steps
+    state = start_state(params, scene, slot, pos, rot, limit)
     # L is unknown for a vocabulary target (no shortest paths are compiled for it): 0, so its train_SPL counts 0
     state = state.replace(hidden=hidden, shuffle=shuffle, vtarget=vtarget, L=jnp.where(vtarget >= 0, 0, state.L))
     return state, observe_state(cfg, params, state)

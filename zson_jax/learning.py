@@ -171,8 +171,9 @@ def make_train(static: StaticConfig):
     tx = optimizer(static.max_grad_norm)
     N, T = static.num_envs, static.rollout_steps
     ecfg = model_env(static.env, spec)
-    if T > ecfg.max_steps:  # the truncation buffer of the rollout holds one episode end per environment
-        raise ValueError(f"rollout_steps={T} exceeds the episode limit max_steps={ecfg.max_steps}")
+    for limit in (ecfg.max_steps, ecfg.hidden_max_steps or ecfg.max_steps):
+        if T > limit:  # the truncation buffer of the rollout holds one episode end per environment
+            raise ValueError(f"rollout_steps={T} exceeds the episode limit {limit}")
 
     def policy(params, carry, obs, first, prev_probs, ctx, prepared, dropout_key=None, tap=None):
         """One step of the model after the episode-start reset. `tap`: the LSTM taps of hoisted_weight_grads;

@@ -90,7 +90,8 @@ class Experiment:
         self.bank, self.info = bank_info or load_bank(cfg.bank or None, detect_distance=cfg.detect_distance)
         # A sharded run builds observations with XLA: GSPMD cannot split the kernel's batch and would gather it.
         observe = "xla" if cfg.observe == "auto" and sharded(cfg) else cfg.observe
-        self.env_cfg = E.EnvConfig(num_rows=len(self.split.rows), max_steps=cfg.train_max_steps, observe=observe)
+        self.env_cfg = E.EnvConfig(num_rows=len(self.split.rows), max_steps=cfg.train_max_steps,
+                                   hidden_max_steps=cfg.hidden_max_steps, observe=observe)
         # env.make_params keeps the last few splits' arrays (a sweep's programs share them); partial_reward and
         # its scale are traced (HParams), so the arrays' own copies are never read in training.
         held_out = tuple(np.flatnonzero(EV.scene_pool(self.bank, "val"))) if cfg.holdout_val else ()
