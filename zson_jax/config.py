@@ -182,9 +182,6 @@ def neutral_where_unused(cfg, given: set[str]):
     if getattr(cfg, "hide_target", None) == 0.0 and hasattr(cfg, "hidden_partial_reward") \
             and "hidden_partial_reward" not in given:
         cfg.hidden_partial_reward = True
-    if getattr(cfg, "hide_target", None) == 0.0 and hasattr(cfg, "hidden_max_steps") \
-            and "hidden_max_steps" not in given:
-        cfg.hidden_max_steps = 0
 
 
 def resolve_matmul_dtype(cfg):
