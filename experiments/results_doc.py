@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from zson_jax import models
-from zson_jax.config import RUN_INDEPENDENT, SSNET_ONLY, TrainConfig, from_saved
+from zson_jax.config import RUN_INDEPENDENT, TrainConfig, from_saved, neutral_values
 from zson_jax.evaluation import PAPER, table
 from zson_jax.vocab import eval_scene_sets
 
@@ -60,8 +60,7 @@ def command_keys(cfg: dict) -> str:
         k for k in cfg if k in defaults and k not in skip and k not in ("model", "split", "seed", "total_episodes")
         and cfg[k] != defaults[k])
     # what parse_overrides makes neutral where it cannot act (config.neutral_where_unused) needs no key
-    neutral = {**(SSNET_ONLY if cfg["model"] != "ssnet" else {}),
-               **({"hidden_partial_reward": True} if cfg.get("hide_target") == 0.0 else {})}
+    neutral = neutral_values(cfg["model"], cfg.get("hide_target"))
     keys = [k for k in keys if not (k in neutral and cfg[k] == neutral[k])]
     n, k = cfg["num_envs"], "attention_kernel_from"
     if k in keys and (cfg["attention"] != "auto" or (cfg[k] <= n) == (defaults[k] <= n)):

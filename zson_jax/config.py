@@ -171,17 +171,23 @@ def parse_overrides(cls, argv: list[str]):
 SSNET_ONLY = {"hide_target": 0.0, "shuffle_rows": 0.0, "vocab_targets": 0.0}
 
 
+def neutral_values(model: str, hide_target) -> dict:
+    """The recipe keys that cannot act for this model and share of hidden episodes, with the values at which they
+    do nothing: SSNet's shares for another model, hidden_partial_reward where no episode is hidden."""
+    return {**(SSNET_ONLY if model != "ssnet" else {}), **({"hidden_partial_reward": True} if hide_target == 0.0 else {})}
+
+
 def neutral_where_unused(cfg, given: set[str]):
-    """The recipe's SSNet-only defaults made neutral where they cannot act, so that config.json says what ran: for
-    another model, and hidden_partial_reward where no episode is hidden. A value given on the command line (or
-    by the preset) stays, so that a contradiction is still refused by validate."""
-    if getattr(cfg, "model", "ssnet") != "ssnet":
-        for k, v in SSNET_ONLY.items():
-            if hasattr(cfg, k) and k not in given:
-                setattr(cfg, k, v)
-    if getattr(cfg, "hide_target", None) == 0.0 and hasattr(cfg, "hidden_partial_reward") \
-            and "hidden_partial_reward" not in given:
-        cfg.hidden_partial_reward = True
+    """The recipe's SSNet-only defaults made neutral where they cannot act (neutral_values), so that config.json
+    says what ran. A value given on the command line (or by the preset) stays, so that a contradiction is still
+    refused by validate."""
+    model = getattr(cfg, "model", "ssnet")
+    hide = getattr(cfg, "hide_target", None)
+    if model != "ssnet" and "hide_target" not in given:
+        hide = SSNET_ONLY["hide_target"]  # the share it is about to take
+    for k, v in neutral_values(model, hide).items():
+        if hasattr(cfg, k) and k not in given:
+            setattr(cfg, k, v)
 
 
 def resolve_matmul_dtype(cfg):
