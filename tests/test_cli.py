@@ -69,6 +69,7 @@ def assert_user_error(r, msg):
     (["lr_final_scale=2"], "lr_final_scale=2.0: a share of lr, from 0 to 1"),
     (["lr_decay_episodes=0"], "lr_decay_episodes=0: must be positive"),
     (["entropy_floor=-0.5"], "entropy_floor=-0.5: must not be negative"),
+    (["stop_loss_coef=nan"], "stop_loss_coef=nan: must not be negative, nor NaN"),
     (["eval_scenes=vall"], "eval_scenes='vall': must be one of test, val (or both, as val+test) (did you mean: val"),
     (["eval_scenes=val+val"], "eval_scenes='val+val': must be one of test, val (or both, as val+test)"),
     (["model=ssnt"], "unknown model 'ssnt': models are ssnet, zs_baseline, mjolnir, random"),

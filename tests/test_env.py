@@ -147,13 +147,16 @@ def test_auto_reset_resets_cs_max_and_reports_spl(tiny):
     L = int(s.L)
     assert 2 <= L <= 5  # it must turn (at most four times) before Done
     words = E.random_words(jax.random.PRNGKey(0), (E.RESET_WORDS,))
-    for a in (LEFT, RIGHT, RIGHT, RIGHT, RIGHT, RIGHT):  # a detour of two turns, then round to +x
+    for i, a in enumerate((LEFT, RIGHT, RIGHT, RIGHT, RIGHT, RIGHT)):  # a detour of two turns, then round to +x
         s, obs, r, done, info = E.step(cfg, p, s, a, words)
         assert not bool(done)
+        if i == 0:
+            assert not bool(info["in_view"])  # of the pose before the action: the Toaster behind
     assert int(s.pose) == pose_index(0, 2, 0) and int(s.t) == 6
     old = s
     s, obs, r, done, info = E.step(cfg, p, s, DONE, words, terminal_obs=True)
-    assert bool(done) and bool(info["success"]) and int(info["length"]) == 7 and int(info["L"]) == L
+    assert bool(done) and bool(info["success"]) and bool(info["in_view"]) and int(info["length"]) == 7
+    assert int(info["L"]) == L
     assert float(info["spl"]) == pytest.approx(L / 7)
     assert int(s.t) == 0 and float(s.cs_max) == 0.0  # the fresh episode starts with CS_max = 0
     # The state and observation after the auto-reset are the fresh episode's; terminal_obs is the old one's view.

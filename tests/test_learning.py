@@ -171,6 +171,30 @@ def test_entropy_floor_raises_the_bonus_below_it_only():
     np.testing.assert_allclose(loss(args[0], 0.01, ent + 0.1, 0.2)[0], loss(args[0], 0.21)[0], rtol=1e-6)
 
 
+def test_stop_loss_against_numpy_and_neutral_at_zero(small_update):
+    """stop_loss is the cross-entropy of Done's probability against in_view; at stop_loss_coef 0 the A2C loss and its
+    gradient are those without it to the bit; in an update a positive weight changes the parameters."""
+    rng = np.random.default_rng(11)
+    T, N = 4, 3
+    args = [jnp.asarray(a) for a in (rng.normal(size=(T, N, 6)), rng.normal(size=(T, N)), rng.integers(0, 6, (T, N)),
+                                     rng.normal(size=(T, N)), rng.normal(size=(T, N)))]
+    in_view = jnp.asarray(rng.random((T, N)) < 0.5)
+    p = np.asarray(jax.nn.softmax(args[0]))[..., 5]
+    y = np.asarray(in_view, float)
+    ref = -np.mean(y * np.log(p) + (1 - y) * np.log(1 - p))
+    np.testing.assert_allclose(Lr.stop_loss(jax.nn.log_softmax(args[0]), in_view), ref, rtol=1e-5)
+    loss = lambda lg, *extra: Lr.a2c_loss(lg, *args[1:], 0.5, 0.01, 0.0, 0.0, *extra)[0]  # noqa: E731
+    chex.assert_trees_all_equal(jax.grad(loss)(args[0], in_view, 0.0), jax.grad(loss)(args[0]))
+    np.testing.assert_allclose(loss(args[0], in_view, 2.0) - loss(args[0]), 2.0 * ref, rtol=1e-5)
+    g = np.asarray(jax.grad(lambda lg: Lr.stop_loss(jax.nn.log_softmax(lg), in_view))(args[0]))[..., 5]
+    assert np.all(np.where(y == 1, g < 0, g > 0))  # descent raises Done's logit in view, lowers it out of view
+
+    update, r, ep = small_update
+    moved, _ = update(r, Lr.HParams.make(stop_loss_coef=1.0), ep)
+    plain, _ = update(r, Lr.HParams.make(), ep)
+    assert any(np.any(a != b) for a, b in zip(jax.tree.leaves(moved.params), jax.tree.leaves(plain.params)))
+
+
 def test_attention_backward_matches_autodiff():
     """The hand-written backward of `attend` (weights recomputed) against autodiff of the plain formula."""
     def plain(q, k, v):

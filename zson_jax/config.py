@@ -31,6 +31,7 @@ class TrainConfig:
     vocab_targets: float = 0.5  # share of training episodes seeking a vocabulary class beyond the 22 targets (SSNet; beyond the paper)
     train_max_steps: int = 30  # actions per training episode at most (the paper's 30; evaluation keeps 100 / 200)
     hidden_max_steps: int = 0  # the same for an episode that hide_target hides (0: train_max_steps; beyond the paper)
+    stop_loss_coef: float = 0.0  # weight of a supervised loss on Done's probability: the target in view or not (beyond the paper)
     holdout_val: bool = False  # train without the validation scenes, so that scenes=val measures rooms never trained in
     detect_distance: float = 1.5  # metres within which objects are detected (SPEC: 1.5; success stays 1.5 m)
     seed: int = 0  # fixes parameters, episodes and sampled actions
@@ -87,7 +88,8 @@ LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "",
                    "hide_target": 0.0, "lr_final_scale": 1.0, "lr_decay_episodes": 900_000, "entropy_floor": 0.0,
                    "entropy_floor_coef": 0.1, "shuffle_rows": 0.0, "hidden_partial_reward": True,
                    "holdout_val": False, "failed_done_reward": 0.0, "train_max_steps": 30,
-                   "detect_distance": 1.5, "vocab_targets": 0.0, "hidden_max_steps": 0}
+                   "detect_distance": 1.5, "vocab_targets": 0.0, "hidden_max_steps": 0,
+                   "stop_loss_coef": 0.0}
 
 
 def from_saved(saved: dict) -> dict:
@@ -244,9 +246,10 @@ def validate(cfg):
             raise UserError(f"num_processes={cfg.num_processes}, but this process belongs to a group of "
                             f"{jax.process_count()} (pass coordinator=HOST:PORT num_processes=N process_id=I)")
     for k in ("entropy_coef", "entropy_floor", "entropy_floor_coef", "value_coef", "partial_reward_scale",
-              "max_grad_norm", "eval_every", "peer_timeout"):
-        if hasattr(cfg, k) and getattr(cfg, k) < 0:
-            raise UserError(f"{k}={getattr(cfg, k)}: must not be negative")
+              "max_grad_norm", "eval_every", "peer_timeout", "stop_loss_coef"):
+        if hasattr(cfg, k) and not getattr(cfg, k) >= 0:  # NaN too, before a compile that would end in NaN
+            v = getattr(cfg, k)
+            raise UserError(f"{k}={v}: must not be negative" + ("" if v == v else ", nor NaN"))
     for k in ("eval_scenes", "scenes"):
         from zson_jax.vocab import SCENE_SETS, eval_scene_sets
 

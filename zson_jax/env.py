@@ -487,8 +487,8 @@ def transition(cfg: EnvConfig, params: EnvParams, state: EnvState, action):
 def step(cfg: EnvConfig, params: EnvParams, state: EnvState, action, words, terminal_obs: bool = False):
     """Step with same-step auto-reset by select. `words`: (RESET_WORDS,) uint32 that draw the next episode if
     this step ends one (`reset_words` makes them for a batch). Returns (state, obs, reward, done, info); info
-    holds the finished episode's statistics (valid where done) and, with terminal_obs, the pre-reset
-    observation."""
+    holds the finished episode's statistics (valid where done), whether the target was in view before the action
+    (in_view: Done would have succeeded) and, with terminal_obs, the pre-reset observation."""
     # A PRNG key passed here would be clamped into 4 words without an error (jnp indexing): refuse it.
     if jnp.shape(words) != (RESET_WORDS,) or jnp.result_type(words) != jnp.uint32:
         raise TypeError(f"env.step takes ({RESET_WORDS},) uint32 reset words (env.reset_words / random_words), "
@@ -498,7 +498,8 @@ def step(cfg: EnvConfig, params: EnvParams, state: EnvState, action, words, term
     fresh, _ = reset_from_words(cfg, params, words)
     state_out = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, new)
     obs = observe_state(cfg, params, state_out)
-    info = {"terminated": terminated, "truncated": truncated, "success": success, "length": new.t,
+    info = {"terminated": terminated, "truncated": truncated, "success": success,
+            "in_view": sought_visible(params, state), "length": new.t,
             "L": new.L, "spl": jnp.where(success, new.L / jnp.maximum(new.L, new.t), 0.0)}
     if terminal_obs:
         info["terminal_obs"] = observe_state(cfg, params, new)

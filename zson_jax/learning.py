@@ -5,7 +5,8 @@ metrics in the scan. A model with dropout (ZS-Baseline) drops in the differentia
 values V(s_T) are taken without it.
 
 Loss (SAVN / SSNet A3C, on batch means): policy -log pi(a) * A, value value_coef * 0.5 (R - V)^2,
-minus entropy_coef * entropy (raised by entropy_floor_coef while the batch's entropy is under entropy_floor).
+minus entropy_coef * entropy (raised by entropy_floor_coef while the batch's entropy is under entropy_floor), plus
+stop_loss_coef times the cross-entropy of Done's probability against whether the target is in view (beyond the paper).
 A is GAE(gamma, tau); it bootstraps from V(s_T) where an episode was cut by
 the step limit (truncation) or by the end of the rollout, and from 0 where it ended with Done.
 """
@@ -21,7 +22,7 @@ from flax import struct
 
 from zson_jax import env as E
 from zson_jax import models
-from zson_jax.actions import NUM_ACTIONS
+from zson_jax.actions import DONE, NUM_ACTIONS
 from zson_jax.models.layers import from_bits, unpack_bf16
 
 METRIC_KEYS = ("episodes", "successes", "spl", "length", "steps", "reward", "loss", "policy_loss", "value_loss",
@@ -76,17 +77,19 @@ class HParams:
     hidden_partial_reward: jax.Array  # () bool: the partial reward in the hidden episodes (env.transition)
     failed_done_reward: jax.Array  # () the reward of a Done without the target in view (env.transition)
     vocab_targets: jax.Array  # () share of training episodes whose target is a vocabulary class (env.reset)
+    stop_loss_coef: jax.Array  # () weight of the supervised stop loss (a2c_loss)
 
     @classmethod
     def make(cls, lr=7e-4, entropy_coef=0.01, value_coef=0.5, gamma=0.99, gae_tau=1.0, partial_reward_scale=1.0,
              partial_reward=True, hide_target=0.0, lr_final_scale=1.0, lr_decay_episodes=900_000, entropy_floor=0.0,
              entropy_floor_coef=0.1, shuffle_rows=0.0, hidden_partial_reward=True, failed_done_reward=0.0,
-             vocab_targets=0.0):
+             vocab_targets=0.0, stop_loss_coef=0.0):
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(f(lr), f(entropy_coef), f(value_coef), f(gamma), f(gae_tau), f(partial_reward_scale),
                    jnp.asarray(partial_reward, bool), f(hide_target), f(lr_final_scale), f(lr_decay_episodes),
                    f(entropy_floor), f(entropy_floor_coef), f(shuffle_rows),
-                   jnp.asarray(hidden_partial_reward, bool), f(failed_done_reward), f(vocab_targets))
+                   jnp.asarray(hidden_partial_reward, bool), f(failed_done_reward), f(vocab_targets),
+                   f(stop_loss_coef))
 
     def lr_at(self, episodes: jax.Array) -> jax.Array:
         """The learning rate after `episodes` training episodes: lr, falling linearly to lr x lr_final_scale at
@@ -148,11 +151,20 @@ def gae(rewards, values, next_values, dones, gamma, tau):
     return adv, adv + values
 
 
+def stop_loss(logp, in_view):
+    """Batch-mean binary cross-entropy of Done's probability p against the target being in view (1) or not (0):
+    the stop of the policy that sees the target's row, taught where the row is hidden too. log(1 - p) is the
+    log-sum-exp of the other actions' log-probabilities (finite wherever the logits are)."""
+    others = jnp.concatenate([logp[..., :DONE], logp[..., DONE + 1:]], -1)
+    y = in_view.astype(logp.dtype)
+    return -(y * logp[..., DONE] + (1.0 - y) * jax.nn.logsumexp(others, -1)).mean()
+
+
 def a2c_loss(logits, values, actions, adv, returns, value_coef, entropy_coef, entropy_floor=0.0,
-             entropy_floor_coef=0.0):
+             entropy_floor_coef=0.0, in_view=None, stop_loss_coef=0.0):
     """Batch-mean A2C loss over (T, N): -log pi(a) A + value_coef * 0.5 (R - V)^2 - c * H, where c is
     entropy_coef, plus entropy_floor_coef while H < entropy_floor (a hinge: the gradient of
-    c' * max(entropy_floor - H, 0) added to the bonus's)."""
+    c' * max(entropy_floor - H, 0) added to the bonus's), plus stop_loss_coef * stop_loss where in_view is given."""
     logp = jax.nn.log_softmax(logits)
     logp_a = jnp.take_along_axis(logp, actions[..., None], -1)[..., 0]
     entropy = -(jnp.exp(logp) * logp).sum(-1).mean()
@@ -160,7 +172,10 @@ def a2c_loss(logits, values, actions, adv, returns, value_coef, entropy_coef, en
     vl = 0.5 * ((returns - values) ** 2).mean()
     # At entropy_floor 0 the weight is entropy_coef to the bit (adds 0 x coef), so older runs reproduce.
     coef = entropy_coef + entropy_floor_coef * (jax.lax.stop_gradient(entropy) < entropy_floor)
-    return pg + value_coef * vl - coef * entropy, (pg, vl, entropy)
+    loss = pg + value_coef * vl - coef * entropy
+    if in_view is not None:  # at stop_loss_coef 0 it adds 0 x a finite number: the loss and gradient to the bit
+        loss = loss + stop_loss_coef * stop_loss(logp, in_view)
+    return loss, (pg, vl, entropy)
 
 
 def make_train(static: StaticConfig):
@@ -248,7 +263,7 @@ def make_train(static: StaticConfig):
                 trunc = info["truncated"]
                 tb = where_rows(trunc, (sg(carry), info["terminal_obs"], probs), tb)
                 tr = {"logits": logits, "value": value, "action": action, "reward": reward, "done": done,
-                      "terminated": info["terminated"], "truncated": trunc}
+                      "terminated": info["terminated"], "truncated": trunc, "in_view": info["in_view"]}
                 if tap is not None:  # x_t^T into column block t: the rollout's (K, T x N) operand, no transpose after
                     bufs = jax.tree.map(lambda b, x: jax.lax.dynamic_update_slice(b, sg(x).T[:, None], (0, t, 0)),
                                         bufs, xh)
@@ -273,7 +288,8 @@ def make_train(static: StaticConfig):
             next_values = jnp.where(tr["truncated"], v_term[None], jnp.where(tr["terminated"], 0.0, following))
             adv, returns = sg(gae(tr["reward"], sg(values), next_values, tr["done"], hp.gamma, hp.gae_tau))
             loss, (pg, vl, entropy) = a2c_loss(tr["logits"], values, tr["action"], adv, returns, hp.value_coef,
-                                               hp.entropy_coef, hp.entropy_floor, hp.entropy_floor_coef)
+                                               hp.entropy_coef, hp.entropy_floor, hp.entropy_floor_coef,
+                                               tr["in_view"], hp.stop_loss_coef)
             return loss, (r, acc, pg, vl, entropy, bufs)
 
         taps, bufs0 = None, None
