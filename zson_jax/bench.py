@@ -1,7 +1,7 @@
 """`python -m zson_jax.bench [key=value ...]`: throughput on the real scene bank, one JSON line.
 
 env_sps: random actions through `env.step` (the model's observations built, auto-reset) over num_envs
-environments.
+environments. Both rates run the default recipe's traced settings (TrainConfig's, as `train` gives them).
 train_sps: the full A2C update loop with the paper-size model (`model=`, SSNet by default: rollout, loss,
 gradient, optimizer).
 flops_per_step: counted from the layer sizes (the spec's `flops`), 3 + 2 / rollout_steps forwards per step.
@@ -29,7 +29,7 @@ from zson_jax import evaluation as EV
 from zson_jax import learning as Lr
 from zson_jax import models
 from zson_jax.actions import NUM_ACTIONS
-from zson_jax.config import TrainConfig, parse_overrides
+from zson_jax.config import TrainConfig, neutral_where_unused, parse_overrides
 from zson_jax.errors import UserError, cli
 from zson_jax.run import Experiment
 from zson_jax.timing import best_time, cpu_info, matmul_gflops, timed
@@ -86,15 +86,16 @@ def main(argv) -> int:
                      updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype, observe=cfg.observe,
                      attention=cfg.attention, attention_kernel_from=cfg.attention_kernel_from,
                      weight_grad=cfg.weight_grad)
+    neutral_where_unused(tc, set())  # another model takes SSNet's shares at 0, as train gives it
     if not models.get(tc.model).trainable:
         raise UserError(f"model={cfg.model} has no training step to measure")
     ex = Experiment(tc)
     ep, N = ex.env_params, cfg.num_envs
     ecfg = Lr.model_env(ex.env_cfg, ex.spec)
 
+    hp = ex.hp  # the default recipe's traced settings (its shares of hidden and vocabulary episodes), as train runs
     env_loop = make_env_loop(ecfg, N, cfg.env_steps_per_call)
-    _, env_compile, env_dt = timed(env_loop, jax.random.PRNGKey(0), ep, repeats=cfg.repeats)
-    hp = Lr.HParams.make()
+    _, env_compile, env_dt = timed(env_loop, jax.random.PRNGKey(0), hp.on(ep), repeats=cfg.repeats)
     runner = jax.jit(ex.init)(jax.random.PRNGKey(0), hp, ep)
     compiled, train_compile, train_dt = timed(ex.chunk, runner, hp, ep, repeats=cfg.repeats)
     steps = N * cfg.rollout_steps * cfg.updates_per_call
