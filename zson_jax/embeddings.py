@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import os
 import re
 from importlib import resources
 from pathlib import Path
@@ -62,8 +64,23 @@ def class_vector(vectors: dict[str, np.ndarray], name: str, where: str = "word-v
     return np.mean([vectors[w] for w in words], axis=0)
 
 
+@functools.lru_cache(maxsize=2)
+def _vectors(path, stamp):
+    """read_glove, kept for the file's (mtime, size) stamp: building a split's arrays reads the vectors several
+    times (the cosines, the rows' words, a model's tables), and a full GloVe file takes seconds to parse."""
+    return read_glove(path)
+
+
+def _stamp(path):
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None  # read_glove reports it
+    return st.st_mtime_ns, st.st_size
+
+
 def class_matrix(names, path: str | Path | None = None) -> np.ndarray:
-    vectors = read_glove(path)
+    vectors = _vectors(path, None if path is None else _stamp(path))
     where = f"word-vector file {path}" if path else "packaged word-vector file"
     return np.stack([class_vector(vectors, n, where) for n in names])
 
