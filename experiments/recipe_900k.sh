@@ -47,11 +47,15 @@
 #        the target being in view, at every training step; in the hidden episodes it asks the stop without the
 #        target's row from what is in view, where r35-r41 moved their seeds along one search-or-stop trade-off
 #   r43: r42 at a quarter of the weight (stop_loss_coef=0.25)
+#   r44: r42 with the in-view steps weighing a tenth of the others (stop_loss_coef=0.1 stop_out_of_view_weight=10:
+#        out of view as in r42, c w = 1): Done's odds a tenth of the chance's, where r42's calibrated Done, sampled,
+#        ended the unseen searches after 9-19 actions
+#   r45: the same at a fiftieth (stop_loss_coef=0.02 stop_out_of_view_weight=50)
 # Each study spells out its schedule, floor and SSNet shares (hide_target, vocab_targets: the default recipe's since
 # r35 became it), so that it keeps its settings (and resumes) whatever the defaults.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25|r26|r27|r28|r29|r30|r31|r32|r33|r34|r35|r36|r37|r38|r39|r40|r41|r42|r43 [core] [runs_dir] [split]}
+study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25|r26|r27|r28|r29|r30|r31|r32|r33|r34|r35|r36|r37|r38|r39|r40|r41|r42|r43|r44|r45 [core] [runs_dir] [split]}
 core=${2:-0}
 runs=${3:-runs}
 split=${4:-14_8}
@@ -89,7 +93,9 @@ case "$study" in
   r41) extra="$r11 hide_target=0.25 hidden_partial_reward=true holdout_val=true vocab_targets=0.5 partial_reward_scale=0.1 $e50" ;;
   r42) extra="$r11 $hidden holdout_val=true vocab_targets=0.5 stop_loss_coef=1 $e50" ;;
   r43) extra="$r11 $hidden holdout_val=true vocab_targets=0.5 stop_loss_coef=0.25 $e50" ;;
-  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27, r28, r29, r30, r31, r32, r33, r34, r35, r36, r37, r38, r39, r40, r41, r42, r43)" >&2; exit 2 ;;
+  r44) extra="$r11 $hidden holdout_val=true vocab_targets=0.5 stop_loss_coef=0.1 stop_out_of_view_weight=10 $e50" ;;
+  r45) extra="$r11 $hidden holdout_val=true vocab_targets=0.5 stop_loss_coef=0.02 stop_out_of_view_weight=50 $e50" ;;
+  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27, r28, r29, r30, r31, r32, r33, r34, r35, r36, r37, r38, r39, r40, r41, r42, r43, r44, r45)" >&2; exit 2 ;;
 esac
 export XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 exec taskset -c "$core" "${PY:-.venv/bin/python}" -m zson_jax.sweep out_dir="$runs/recipe_${split}_$study" \

@@ -183,6 +183,8 @@ def test_stop_loss_against_numpy_and_neutral_at_zero(small_update):
     y = np.asarray(in_view, float)
     ref = -np.mean(y * np.log(p) + (1 - y) * np.log(1 - p))
     np.testing.assert_allclose(Lr.stop_loss(jax.nn.log_softmax(args[0]), in_view), ref, rtol=1e-5)
+    ref4 = -np.mean(y * np.log(p) + 4.0 * (1 - y) * np.log(1 - p))  # out-of-view steps weighing 4
+    np.testing.assert_allclose(Lr.stop_loss(jax.nn.log_softmax(args[0]), in_view, 4.0), ref4, rtol=1e-5)
     loss = lambda lg, *extra: Lr.a2c_loss(lg, *args[1:], 0.5, 0.01, 0.0, 0.0, *extra)[0]  # noqa: E731
     chex.assert_trees_all_equal(jax.grad(loss)(args[0], in_view, 0.0), jax.grad(loss)(args[0]))
     np.testing.assert_allclose(loss(args[0], in_view, 2.0) - loss(args[0]), 2.0 * ref, rtol=1e-5)

@@ -32,6 +32,7 @@ class TrainConfig:
     train_max_steps: int = 30  # actions per training episode at most (the paper's 30; evaluation keeps 100 / 200)
     hidden_max_steps: int = 0  # the same for an episode that hide_target hides (0: train_max_steps; beyond the paper)
     stop_loss_coef: float = 0.0  # weight of a supervised loss on Done's probability: the target in view or not (beyond the paper)
+    stop_out_of_view_weight: float = 1.0  # weight of that loss's steps without the target in view (w: Done's odds w-fold lower)
     holdout_val: bool = False  # train without the validation scenes, so that scenes=val measures rooms never trained in
     detect_distance: float = 1.5  # metres within which objects are detected (SPEC: 1.5; success stays 1.5 m)
     seed: int = 0  # fixes parameters, episodes and sampled actions
@@ -89,7 +90,7 @@ LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "",
                    "entropy_floor_coef": 0.1, "shuffle_rows": 0.0, "hidden_partial_reward": True,
                    "holdout_val": False, "failed_done_reward": 0.0, "train_max_steps": 30,
                    "detect_distance": 1.5, "vocab_targets": 0.0, "hidden_max_steps": 0,
-                   "stop_loss_coef": 0.0}
+                   "stop_loss_coef": 0.0, "stop_out_of_view_weight": 1.0}
 
 
 def from_saved(saved: dict) -> dict:
@@ -246,7 +247,8 @@ def validate(cfg):
             raise UserError(f"num_processes={cfg.num_processes}, but this process belongs to a group of "
                             f"{jax.process_count()} (pass coordinator=HOST:PORT num_processes=N process_id=I)")
     for k in ("entropy_coef", "entropy_floor", "entropy_floor_coef", "value_coef", "partial_reward_scale",
-              "max_grad_norm", "eval_every", "peer_timeout", "stop_loss_coef"):
+              "max_grad_norm", "eval_every", "peer_timeout", "stop_loss_coef",
+              "stop_out_of_view_weight"):
         if hasattr(cfg, k) and not getattr(cfg, k) >= 0:  # NaN too, before a compile that would end in NaN
             v = getattr(cfg, k)
             raise UserError(f"{k}={v}: must not be negative" + ("" if v == v else ", nor NaN"))
@@ -292,6 +294,9 @@ def validate(cfg):
     if getattr(cfg, "hidden_max_steps", 0) and getattr(cfg, "hide_target", 0.0) == 0.0:
         raise UserError(f"hidden_max_steps={cfg.hidden_max_steps} acts only in the episodes that hide_target hides; "
                         f"hide_target=0")
+    if getattr(cfg, "stop_out_of_view_weight", 1.0) != 1.0 and getattr(cfg, "stop_loss_coef", 0.0) == 0.0:
+        raise UserError(f"stop_out_of_view_weight={cfg.stop_out_of_view_weight} weighs a part of the stop loss; "
+                        f"stop_loss_coef=0 turns that loss off")
     if hasattr(cfg, "weight_grad"):
         from zson_jax.learning import WEIGHT_GRADS
 

@@ -78,18 +78,19 @@ class HParams:
     failed_done_reward: jax.Array  # () the reward of a Done without the target in view (env.transition)
     vocab_targets: jax.Array  # () share of training episodes whose target is a vocabulary class (env.reset)
     stop_loss_coef: jax.Array  # () weight of the supervised stop loss (a2c_loss)
+    stop_out_of_view_weight: jax.Array  # () weight of its out-of-view steps (stop_loss)
 
     @classmethod
     def make(cls, lr=7e-4, entropy_coef=0.01, value_coef=0.5, gamma=0.99, gae_tau=1.0, partial_reward_scale=1.0,
              partial_reward=True, hide_target=0.0, lr_final_scale=1.0, lr_decay_episodes=900_000, entropy_floor=0.0,
              entropy_floor_coef=0.1, shuffle_rows=0.0, hidden_partial_reward=True, failed_done_reward=0.0,
-             vocab_targets=0.0, stop_loss_coef=0.0):
+             vocab_targets=0.0, stop_loss_coef=0.0, stop_out_of_view_weight=1.0):
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(f(lr), f(entropy_coef), f(value_coef), f(gamma), f(gae_tau), f(partial_reward_scale),
                    jnp.asarray(partial_reward, bool), f(hide_target), f(lr_final_scale), f(lr_decay_episodes),
                    f(entropy_floor), f(entropy_floor_coef), f(shuffle_rows),
                    jnp.asarray(hidden_partial_reward, bool), f(failed_done_reward), f(vocab_targets),
-                   f(stop_loss_coef))
+                   f(stop_loss_coef), f(stop_out_of_view_weight))
 
     def lr_at(self, episodes: jax.Array) -> jax.Array:
         """The learning rate after `episodes` training episodes: lr, falling linearly to lr x lr_final_scale at
@@ -151,17 +152,20 @@ def gae(rewards, values, next_values, dones, gamma, tau):
     return adv, adv + values
 
 
-def stop_loss(logp, in_view):
+def stop_loss(logp, in_view, out_of_view_weight=1.0):
     """Batch-mean binary cross-entropy of Done's probability p against the target being in view (1) or not (0):
-    the stop of the policy that sees the target's row, taught where the row is hidden too. log(1 - p) is the
-    log-sum-exp of the other actions' log-probabilities (finite wherever the logits are)."""
+    the stop of the policy that sees the target's row, taught where the row is hidden too. The out-of-view steps
+    weigh out_of_view_weight w: its minimum is then at Done's odds p / (1 - p) = P / (w (1 - P)) for a chance P
+    that the target is in view, so that a policy whose actions are sampled does not take Done wherever P is
+    middling. log(1 - p) is the log-sum-exp of the other actions' log-probabilities (finite wherever the logits
+    are)."""
     others = jnp.concatenate([logp[..., :DONE], logp[..., DONE + 1:]], -1)
     y = in_view.astype(logp.dtype)
-    return -(y * logp[..., DONE] + (1.0 - y) * jax.nn.logsumexp(others, -1)).mean()
+    return -(y * logp[..., DONE] + out_of_view_weight * (1.0 - y) * jax.nn.logsumexp(others, -1)).mean()
 
 
 def a2c_loss(logits, values, actions, adv, returns, value_coef, entropy_coef, entropy_floor=0.0,
-             entropy_floor_coef=0.0, in_view=None, stop_loss_coef=0.0):
+             entropy_floor_coef=0.0, in_view=None, stop_loss_coef=0.0, stop_out_of_view_weight=1.0):
     """Batch-mean A2C loss over (T, N): -log pi(a) A + value_coef * 0.5 (R - V)^2 - c * H, where c is
     entropy_coef, plus entropy_floor_coef while H < entropy_floor (a hinge: the gradient of
     c' * max(entropy_floor - H, 0) added to the bonus's), plus stop_loss_coef * stop_loss where in_view is given."""
@@ -174,7 +178,7 @@ def a2c_loss(logits, values, actions, adv, returns, value_coef, entropy_coef, en
     coef = entropy_coef + entropy_floor_coef * (jax.lax.stop_gradient(entropy) < entropy_floor)
     loss = pg + value_coef * vl - coef * entropy
     if in_view is not None:  # at stop_loss_coef 0 it adds 0 x a finite number: the loss and gradient to the bit
-        loss = loss + stop_loss_coef * stop_loss(logp, in_view)
+        loss = loss + stop_loss_coef * stop_loss(logp, in_view, stop_out_of_view_weight)
     return loss, (pg, vl, entropy)
 
 
@@ -289,7 +293,7 @@ def make_train(static: StaticConfig):
             adv, returns = sg(gae(tr["reward"], sg(values), next_values, tr["done"], hp.gamma, hp.gae_tau))
             loss, (pg, vl, entropy) = a2c_loss(tr["logits"], values, tr["action"], adv, returns, hp.value_coef,
                                                hp.entropy_coef, hp.entropy_floor, hp.entropy_floor_coef,
-                                               tr["in_view"], hp.stop_loss_coef)
+                                               tr["in_view"], hp.stop_loss_coef, hp.stop_out_of_view_weight)
             return loss, (r, acc, pg, vl, entropy, bufs)
 
         taps, bufs0 = None, None
