@@ -171,9 +171,10 @@ def test_entropy_floor_raises_the_bonus_below_it_only():
     np.testing.assert_allclose(loss(args[0], 0.01, ent + 0.1, 0.2)[0], loss(args[0], 0.21)[0], rtol=1e-6)
 
 
-def test_stop_loss_against_numpy_and_neutral_at_zero(small_update):
+def test_stop_loss_against_numpy_and_neutral_at_zero(small, small_update):
     """stop_loss is the cross-entropy of Done's probability against in_view; at stop_loss_coef 0 the A2C loss and its
-    gradient are those without it to the bit; in an update a positive weight changes the parameters."""
+    gradient are those without it to the bit; in the program with the loss (StaticConfig.stop_loss, which
+    run.static_config turns on for a positive weight) a positive weight changes the parameters."""
     rng = np.random.default_rng(11)
     T, N = 4, 3
     args = [jnp.asarray(a) for a in (rng.normal(size=(T, N, 6)), rng.normal(size=(T, N)), rng.integers(0, 6, (T, N)),
@@ -191,7 +192,15 @@ def test_stop_loss_against_numpy_and_neutral_at_zero(small_update):
     g = np.asarray(jax.grad(lambda lg: Lr.stop_loss(jax.nn.log_softmax(lg), in_view))(args[0]))[..., 5]
     assert np.all(np.where(y == 1, g < 0, g > 0))  # descent raises Done's logit in view, lowers it out of view
 
-    update, r, ep = small_update
+    import dataclasses
+
+    from zson_jax.config import TrainConfig
+    from zson_jax.run import static_config
+
+    assert static_config(TrainConfig(stop_loss_coef=0.1), small[0].env).stop_loss
+    assert not static_config(TrainConfig(), small[0].env).stop_loss
+    _, r, ep = small_update
+    update = jax.jit(Lr.make_train(dataclasses.replace(small[0], stop_loss=True))[1])
     moved, _ = update(r, Lr.HParams.make(stop_loss_coef=1.0), ep)
     plain, _ = update(r, Lr.HParams.make(), ep)
     assert any(np.any(a != b) for a, b in zip(jax.tree.leaves(moved.params), jax.tree.leaves(plain.params)))

@@ -46,6 +46,9 @@ class StaticConfig:
     # backward scan (faster), or "per_step", autodiff's T products accumulated inside it (runs recorded before
     # the option); the two agree to float32 rounding (another order of the same sum)
     weight_grad: str = "hoisted"
+    # the supervised stop loss (HParams.stop_loss_coef) in the program: without it the program is the one of the
+    # runs recorded before the loss, to the bit (a term of weight 0 still moves XLA's fusions and their roundings)
+    stop_loss: bool = False
 
     @property
     def spec(self) -> models.ModelSpec:
@@ -177,7 +180,7 @@ def a2c_loss(logits, values, actions, adv, returns, value_coef, entropy_coef, en
     # At entropy_floor 0 the weight is entropy_coef to the bit (adds 0 x coef), so older runs reproduce.
     coef = entropy_coef + entropy_floor_coef * (jax.lax.stop_gradient(entropy) < entropy_floor)
     loss = pg + value_coef * vl - coef * entropy
-    if in_view is not None:  # at stop_loss_coef 0 it adds 0 x a finite number: the loss and gradient to the bit
+    if in_view is not None:  # at stop_loss_coef 0 it adds 0 x a finite number: the same loss and gradient
         loss = loss + stop_loss_coef * stop_loss(logp, in_view, stop_out_of_view_weight)
     return loss, (pg, vl, entropy)
 
@@ -267,7 +270,9 @@ def make_train(static: StaticConfig):
                 trunc = info["truncated"]
                 tb = where_rows(trunc, (sg(carry), info["terminal_obs"], probs), tb)
                 tr = {"logits": logits, "value": value, "action": action, "reward": reward, "done": done,
-                      "terminated": info["terminated"], "truncated": trunc, "in_view": info["in_view"]}
+                      "terminated": info["terminated"], "truncated": trunc}
+                if static.stop_loss:
+                    tr["in_view"] = info["in_view"]
                 if tap is not None:  # x_t^T into column block t: the rollout's (K, T x N) operand, no transpose after
                     bufs = jax.tree.map(lambda b, x: jax.lax.dynamic_update_slice(b, sg(x).T[:, None], (0, t, 0)),
                                         bufs, xh)
@@ -293,7 +298,7 @@ def make_train(static: StaticConfig):
             adv, returns = sg(gae(tr["reward"], sg(values), next_values, tr["done"], hp.gamma, hp.gae_tau))
             loss, (pg, vl, entropy) = a2c_loss(tr["logits"], values, tr["action"], adv, returns, hp.value_coef,
                                                hp.entropy_coef, hp.entropy_floor, hp.entropy_floor_coef,
-                                               tr["in_view"], hp.stop_loss_coef, hp.stop_out_of_view_weight)
+                                               tr.get("in_view"), hp.stop_loss_coef, hp.stop_out_of_view_weight)
             return loss, (r, acc, pg, vl, entropy, bufs)
 
         taps, bufs0 = None, None

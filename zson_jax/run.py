@@ -33,7 +33,8 @@ def static_config(cfg: TrainConfig, env_cfg: E.EnvConfig) -> Lr.StaticConfig:
                            self_attention=cfg.self_attention, max_grad_norm=cfg.max_grad_norm,
                            updates_per_call=cfg.updates_per_call,
                            matmul_dtype=preferred_matmul_dtype() if cfg.matmul_dtype == "auto" else cfg.matmul_dtype,
-                           attention=attention_impl(cfg), weight_grad=cfg.weight_grad)
+                           attention=attention_impl(cfg), weight_grad=cfg.weight_grad,
+                           stop_loss=getattr(cfg, "stop_loss_coef", 0.0) > 0)
 
 
 def attention_impl(cfg: TrainConfig) -> str:

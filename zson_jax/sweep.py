@@ -111,10 +111,12 @@ def parse(argv: list[str]) -> tuple[dict, list[Member]]:
 
 
 def programs(members: list[Member]) -> list[list[Member]]:
-    """Members grouped by everything but the traced settings, in the order they first appear."""
+    """Members grouped by everything but the traced settings (and whether the stop loss is on: a static switch of
+    the program), in the order they first appear."""
     groups: dict[str, list[Member]] = {}
     for mb in members:
-        key = json.dumps({k: v for k, v in to_dict(mb.cfg).items() if k not in NOT_PROGRAM}, sort_keys=True)
+        key = json.dumps({**{k: v for k, v in to_dict(mb.cfg).items() if k not in NOT_PROGRAM},
+                          "stop_loss": mb.cfg.stop_loss_coef > 0}, sort_keys=True)  # StaticConfig.stop_loss
         groups.setdefault(key, []).append(mb)
     return list(groups.values())
 
