@@ -193,6 +193,11 @@ def neutral_where_unused(cfg, given: set[str]):
             setattr(cfg, k, v)
 
 
+def stop_loss_on(cfg) -> bool:
+    """Whether the program holds the supervised stop loss (a static switch: learning.StaticConfig.stop_loss)."""
+    return getattr(cfg, "stop_loss_coef", 0.0) > 0
+
+
 def resolve_matmul_dtype(cfg):
     """matmul_dtype=auto made concrete, so that config.json says what ran: a resumed run keeps its own (from its
     config.json), anything else takes this machine's (timing.preferred_matmul_dtype)."""
@@ -249,8 +254,8 @@ def validate(cfg):
     for k in ("entropy_coef", "entropy_floor", "entropy_floor_coef", "value_coef", "partial_reward_scale",
               "max_grad_norm", "eval_every", "peer_timeout", "stop_loss_coef",
               "stop_out_of_view_weight"):
-        if hasattr(cfg, k) and not getattr(cfg, k) >= 0:  # NaN too, before a compile that would end in NaN
-            v = getattr(cfg, k)
+        v = getattr(cfg, k, 0)
+        if not v >= 0:  # NaN too, before a compile that would end in NaN
             raise UserError(f"{k}={v}: must not be negative" + ("" if v == v else ", nor NaN"))
     for k in ("eval_scenes", "scenes"):
         from zson_jax.vocab import SCENE_SETS, eval_scene_sets

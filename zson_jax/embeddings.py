@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-import os
 import re
 from importlib import resources
 from pathlib import Path
@@ -11,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from zson_jax.errors import UserError
+from zson_jax.recent import Recent, file_key
 from zson_jax.vocab import TARGETS, VOCAB
 
 DEFAULT_GLOVE = "glove_thorv1_300.txt"  # the 106 300-d vectors MJOLNIR and SSNet used, packaged
@@ -64,23 +63,14 @@ def class_vector(vectors: dict[str, np.ndarray], name: str, where: str = "word-v
     return np.mean([vectors[w] for w in words], axis=0)
 
 
-@functools.lru_cache(maxsize=2)
-def _vectors(path, stamp):
-    """read_glove, kept for the file's (mtime, size) stamp: building a split's arrays reads the vectors several
-    times (the cosines, the rows' words, a model's tables), and a full GloVe file takes seconds to parse."""
-    return read_glove(path)
-
-
-def _stamp(path):
-    try:
-        st = os.stat(path)
-    except OSError:
-        return None  # read_glove reports it
-    return st.st_mtime_ns, st.st_size
+# read_glove's last files by contents: a split's arrays read the vectors several times (the cosines, the rows'
+# words, a model's tables), and a full GloVe file takes seconds to parse. An unreadable file is not kept.
+_VECTORS = Recent(2)
 
 
 def class_matrix(names, path: str | Path | None = None) -> np.ndarray:
-    vectors = _vectors(path, None if path is None else _stamp(path))
+    key = file_key(path)
+    vectors = _VECTORS.get(key) or _VECTORS.put(key, read_glove(path))
     where = f"word-vector file {path}" if path else "packaged word-vector file"
     return np.stack([class_vector(vectors, n, where) for n in names])
 

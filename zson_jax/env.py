@@ -19,7 +19,6 @@ episodes a target among the vocabulary classes that are not one of the 22 (`EnvP
 from __future__ import annotations
 
 import dataclasses
-import os
 from typing import Callable
 
 import jax
@@ -31,7 +30,7 @@ from zson_jax import kernels
 from zson_jax.embeddings import class_matrix, cosine_matrix
 from zson_jax.errors import UserError
 from zson_jax.actions import DONE
-from zson_jax.recent import Recent
+from zson_jax.recent import Recent, file_key
 from zson_jax.scenes import NUM_ROT, SceneBank, pose_index
 from zson_jax.vocab import ROOM_TYPES, TARGETS, VOCAB, VOCAB_INDEX, Split
 
@@ -114,23 +113,13 @@ def make_params(bank: SceneBank, split: Split, partial_reward_scale=1.0, glove_p
     `tables(bank, split, glove_path, package)`: a model's own per-split arrays (ModelSpec.tables), kept in
     `extra`; `package`: the scene file the bank was compiled from (None: the packaged one). The arrays of the
     last few calls are kept (slow to build): the experiments of a sweep or of the tests share them."""
-    key = (id(bank), split.name, tuple(split.rows), tuple(split.seen), _file_key(glove_path), train, tables,
-           _file_key(package), tuple(exclude))
+    key = (id(bank), split.name, tuple(split.rows), tuple(split.seen), file_key(glove_path), train, tables,
+           file_key(package), tuple(exclude))
     hit = _PARAMS.get(key)
     if hit is None or hit[0] is not bank:  # the bank itself is kept in the entry, so its id is not reused
         hit = _PARAMS.put(key, (bank, _build_params(bank, split, glove_path, train, tables, package, exclude)))
     return hit[1].replace(partial_reward_scale=jax.device_put(np.float32(partial_reward_scale)),
                           partial_reward=jax.device_put(np.bool_(partial_reward)))
-
-
-def _file_key(path):
-    if path is None:
-        return None
-    try:
-        st = os.stat(path)
-    except OSError:
-        return str(path)
-    return str(path), st.st_mtime_ns, st.st_size
 
 
 def _build_params(bank: SceneBank, split: Split, glove_path, train, tables, package, exclude) -> EnvParams:

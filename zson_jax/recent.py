@@ -3,6 +3,7 @@ is built once, and a process that builds many keeps only the last few."""
 
 from __future__ import annotations
 
+import os
 from collections import OrderedDict
 
 
@@ -25,3 +26,14 @@ class Recent:
         while len(self._items) > self.keep:
             self._items.popitem(last=False)
         return value
+
+
+def file_key(path):
+    """A memo's key for a file's contents: its path with its mtime and size (None stays None: a packaged file)."""
+    if path is None:
+        return None
+    try:
+        st = os.stat(path)
+    except OSError:
+        return str(path)
+    return str(path), st.st_mtime_ns, st.st_size

@@ -19,7 +19,7 @@ from zson_jax import env as E
 from zson_jax import evaluation as EV
 from zson_jax import learning as Lr
 from zson_jax import models
-from zson_jax.config import RUN_INDEPENDENT, TrainConfig, from_saved, to_dict
+from zson_jax.config import RUN_INDEPENDENT, TrainConfig, from_saved, stop_loss_on, to_dict
 from zson_jax.errors import UserError
 from zson_jax.ithor import package_path
 from zson_jax.scenes import load_bank
@@ -34,7 +34,7 @@ def static_config(cfg: TrainConfig, env_cfg: E.EnvConfig) -> Lr.StaticConfig:
                            updates_per_call=cfg.updates_per_call,
                            matmul_dtype=preferred_matmul_dtype() if cfg.matmul_dtype == "auto" else cfg.matmul_dtype,
                            attention=attention_impl(cfg), weight_grad=cfg.weight_grad,
-                           stop_loss=getattr(cfg, "stop_loss_coef", 0.0) > 0)
+                           stop_loss=stop_loss_on(cfg))
 
 
 def attention_impl(cfg: TrainConfig) -> str:

@@ -28,7 +28,7 @@ if __name__ == "__main__":
     exit_on_sigint(EARLY_INTERRUPT)
 
 from zson_jax import evaluation as EV  # noqa: E402
-from zson_jax.config import TrainConfig, key_values, parse_overrides, to_dict  # noqa: E402
+from zson_jax.config import TrainConfig, key_values, parse_overrides, stop_loss_on, to_dict  # noqa: E402
 from zson_jax.vocab import SPLITS  # noqa: E402
 
 TRACED = ("seed", "lr", "entropy_coef", "value_coef", "gamma", "gae_tau", "partial_reward_scale", "partial_reward",
@@ -116,7 +116,7 @@ def programs(members: list[Member]) -> list[list[Member]]:
     groups: dict[str, list[Member]] = {}
     for mb in members:
         key = json.dumps({**{k: v for k, v in to_dict(mb.cfg).items() if k not in NOT_PROGRAM},
-                          "stop_loss": mb.cfg.stop_loss_coef > 0}, sort_keys=True)  # StaticConfig.stop_loss
+                          "stop_loss": stop_loss_on(mb.cfg)}, sort_keys=True)
         groups.setdefault(key, []).append(mb)
     return list(groups.values())
 
