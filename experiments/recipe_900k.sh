@@ -51,11 +51,15 @@
 #        out of view as in r42, c w = 1): Done's odds a tenth of the chance's, where r42's calibrated Done, sampled,
 #        ended the unseen searches after 9-19 actions
 #   r45: the same at a fiftieth (stop_loss_coef=0.02 stop_out_of_view_weight=50)
+#   r46: r44 with the stop loss's weight falling linearly to 0 over the first 300,000 episodes, with the learning
+#        rate (stop_loss_decay_episodes=300000): r44 led r35 to 250,000 episodes and fell below it from 500,000, as
+#        if its dense labels of the training rooms' poses were learnt by heart: does the early lead stay when the
+#        labels end before then?
 # Each study spells out its schedule, floor and SSNet shares (hide_target, vocab_targets: the default recipe's since
 # r35 became it), so that it keeps its settings (and resumes) whatever the defaults.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25|r26|r27|r28|r29|r30|r31|r32|r33|r34|r35|r36|r37|r38|r39|r40|r41|r42|r43|r44|r45 [core] [runs_dir] [split]}
+study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25|r26|r27|r28|r29|r30|r31|r32|r33|r34|r35|r36|r37|r38|r39|r40|r41|r42|r43|r44|r45|r46 [core] [runs_dir] [split]}
 core=${2:-0}
 runs=${3:-runs}
 split=${4:-14_8}
@@ -95,7 +99,8 @@ case "$study" in
   r43) extra="$r11 $hidden holdout_val=true vocab_targets=0.5 stop_loss_coef=0.25 $e50" ;;
   r44) extra="$r11 $hidden holdout_val=true vocab_targets=0.5 stop_loss_coef=0.1 stop_out_of_view_weight=10 $e50" ;;
   r45) extra="$r11 $hidden holdout_val=true vocab_targets=0.5 stop_loss_coef=0.02 stop_out_of_view_weight=50 $e50" ;;
-  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27, r28, r29, r30, r31, r32, r33, r34, r35, r36, r37, r38, r39, r40, r41, r42, r43, r44, r45)" >&2; exit 2 ;;
+  r46) extra="$r11 $hidden holdout_val=true vocab_targets=0.5 stop_loss_coef=0.1 stop_out_of_view_weight=10 stop_loss_decay_episodes=300000 $e50" ;;
+  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27, r28, r29, r30, r31, r32, r33, r34, r35, r36, r37, r38, r39, r40, r41, r42, r43, r44, r45, r46)" >&2; exit 2 ;;
 esac
 export XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 exec taskset -c "$core" "${PY:-.venv/bin/python}" -m zson_jax.sweep out_dir="$runs/recipe_${split}_$study" \

@@ -72,6 +72,9 @@ def assert_user_error(r, msg):
     (["stop_loss_coef=nan"], "stop_loss_coef=nan: must not be negative, nor NaN"),
     (["stop_out_of_view_weight=10"], "stop_out_of_view_weight=10.0 weighs a part of the stop loss; stop_loss_coef=0 "
      "turns that loss off"),
+    (["stop_loss_decay_episodes=300000"], "stop_loss_decay_episodes=300000 schedules the stop loss's weight; "
+     "stop_loss_coef=0 turns that loss off"),
+    (["stop_loss_coef=0.1", "stop_loss_decay_episodes=-5"], "stop_loss_decay_episodes=-5: must not be negative"),
     (["eval_scenes=vall"], "eval_scenes='vall': must be one of test, val (or both, as val+test) (did you mean: val"),
     (["eval_scenes=val+val"], "eval_scenes='val+val': must be one of test, val (or both, as val+test)"),
     (["model=ssnt"], "unknown model 'ssnt': models are ssnet, zs_baseline, mjolnir, random"),

@@ -333,6 +333,14 @@ def test_learning_rate_schedule(small_update):
     const = Lr.HParams.make(lr=1e-3)
     for e in (0, 123_456, 10**7):
         assert np.asarray(const.lr_at(jnp.asarray(e, jnp.int32))).tobytes() == np.asarray(const.lr).tobytes()
+    # the stop loss's weight likewise: linear to 0 at stop_loss_decay_episodes, 0 after, held to the bit at 0
+    hp = Lr.HParams.make(stop_loss_coef=0.1, stop_loss_decay_episodes=100)
+    got = [float(hp.stop_loss_at(jnp.asarray(e, jnp.int32))) for e in (0, 50, 100, 1000)]
+    np.testing.assert_allclose(got, [0.1, 0.05, 0.0, 0.0], rtol=1e-6, atol=0)
+    held = Lr.HParams.make(stop_loss_coef=0.1)
+    for e in (0, 123_456, 10**7):
+        assert np.asarray(held.stop_loss_at(jnp.asarray(e, jnp.int32))).tobytes() == \
+            np.asarray(held.stop_loss_coef).tobytes()
 
     update, r, ep = small_update  # the runner does not depend on the hyperparameters
     hp = Lr.HParams.make(lr=1e-3, lr_final_scale=0.0, lr_decay_episodes=1)

@@ -33,6 +33,7 @@ class TrainConfig:
     hidden_max_steps: int = 0  # the same for an episode that hide_target hides (0: train_max_steps; beyond the paper)
     stop_loss_coef: float = 0.0  # weight of a supervised loss on Done's probability: the target in view or not (beyond the paper)
     stop_out_of_view_weight: float = 1.0  # weight of that loss's steps without the target in view (w: Done's odds w-fold lower)
+    stop_loss_decay_episodes: int = 0  # training episodes over which stop_loss_coef falls linearly to 0 (0: held)
     holdout_val: bool = False  # train without the validation scenes, so that scenes=val measures rooms never trained in
     detect_distance: float = 1.5  # metres within which objects are detected (SPEC: 1.5; success stays 1.5 m)
     seed: int = 0  # fixes parameters, episodes and sampled actions
@@ -90,7 +91,7 @@ LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "",
                    "entropy_floor_coef": 0.1, "shuffle_rows": 0.0, "hidden_partial_reward": True,
                    "holdout_val": False, "failed_done_reward": 0.0, "train_max_steps": 30,
                    "detect_distance": 1.5, "vocab_targets": 0.0, "hidden_max_steps": 0,
-                   "stop_loss_coef": 0.0, "stop_out_of_view_weight": 1.0}
+                   "stop_loss_coef": 0.0, "stop_out_of_view_weight": 1.0, "stop_loss_decay_episodes": 0}
 
 
 def from_saved(saved: dict) -> dict:
@@ -253,7 +254,7 @@ def validate(cfg):
                             f"{jax.process_count()} (pass coordinator=HOST:PORT num_processes=N process_id=I)")
     for k in ("entropy_coef", "entropy_floor", "entropy_floor_coef", "value_coef", "partial_reward_scale",
               "max_grad_norm", "eval_every", "peer_timeout", "stop_loss_coef",
-              "stop_out_of_view_weight"):
+              "stop_out_of_view_weight", "stop_loss_decay_episodes"):
         v = getattr(cfg, k, 0)
         if not v >= 0:  # NaN too, before a compile that would end in NaN
             raise UserError(f"{k}={v}: must not be negative" + ("" if v == v else ", nor NaN"))
@@ -301,6 +302,9 @@ def validate(cfg):
                         f"hide_target=0")
     if getattr(cfg, "stop_out_of_view_weight", 1.0) != 1.0 and getattr(cfg, "stop_loss_coef", 0.0) == 0.0:
         raise UserError(f"stop_out_of_view_weight={cfg.stop_out_of_view_weight} weighs a part of the stop loss; "
+                        f"stop_loss_coef=0 turns that loss off")
+    if getattr(cfg, "stop_loss_decay_episodes", 0) and getattr(cfg, "stop_loss_coef", 0.0) == 0.0:
+        raise UserError(f"stop_loss_decay_episodes={cfg.stop_loss_decay_episodes} schedules the stop loss's weight; "
                         f"stop_loss_coef=0 turns that loss off")
     if hasattr(cfg, "weight_grad"):
         from zson_jax.learning import WEIGHT_GRADS

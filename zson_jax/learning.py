@@ -6,7 +6,8 @@ values V(s_T) are taken without it.
 
 Loss (SAVN / SSNet A3C, on batch means): policy -log pi(a) * A, value value_coef * 0.5 (R - V)^2,
 minus entropy_coef * entropy (raised by entropy_floor_coef while the batch's entropy is under entropy_floor), plus
-stop_loss_coef times the cross-entropy of Done's probability against whether the target is in view (beyond the paper).
+stop_loss_coef times the cross-entropy of Done's probability against whether the target is in view (beyond the paper;
+the weight falls linearly to 0 over stop_loss_decay_episodes where that is set).
 A is GAE(gamma, tau); it bootstraps from V(s_T) where an episode was cut by
 the step limit (truncation) or by the end of the rollout, and from 0 where it ended with Done.
 """
@@ -82,24 +83,32 @@ class HParams:
     vocab_targets: jax.Array  # () share of training episodes whose target is a vocabulary class (env.reset)
     stop_loss_coef: jax.Array  # () weight of the supervised stop loss (a2c_loss)
     stop_out_of_view_weight: jax.Array  # () weight of its out-of-view steps (stop_loss)
+    stop_loss_decay_episodes: jax.Array  # () training episodes over which that weight falls linearly to 0 (0: held)
 
     @classmethod
     def make(cls, lr=7e-4, entropy_coef=0.01, value_coef=0.5, gamma=0.99, gae_tau=1.0, partial_reward_scale=1.0,
              partial_reward=True, hide_target=0.0, lr_final_scale=1.0, lr_decay_episodes=900_000, entropy_floor=0.0,
              entropy_floor_coef=0.1, shuffle_rows=0.0, hidden_partial_reward=True, failed_done_reward=0.0,
-             vocab_targets=0.0, stop_loss_coef=0.0, stop_out_of_view_weight=1.0):
+             vocab_targets=0.0, stop_loss_coef=0.0, stop_out_of_view_weight=1.0, stop_loss_decay_episodes=0):
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(f(lr), f(entropy_coef), f(value_coef), f(gamma), f(gae_tau), f(partial_reward_scale),
                    jnp.asarray(partial_reward, bool), f(hide_target), f(lr_final_scale), f(lr_decay_episodes),
                    f(entropy_floor), f(entropy_floor_coef), f(shuffle_rows),
                    jnp.asarray(hidden_partial_reward, bool), f(failed_done_reward), f(vocab_targets),
-                   f(stop_loss_coef), f(stop_out_of_view_weight))
+                   f(stop_loss_coef), f(stop_out_of_view_weight), f(stop_loss_decay_episodes))
 
     def lr_at(self, episodes: jax.Array) -> jax.Array:
         """The learning rate after `episodes` training episodes: lr, falling linearly to lr x lr_final_scale at
         lr_decay_episodes and held there. At lr_final_scale 1 it is lr to the bit (1 - 0 x share)."""
         share = jnp.minimum(episodes.astype(jnp.float32) / self.lr_decay_episodes, 1.0)
         return self.lr * (1.0 - (1.0 - self.lr_final_scale) * share)
+
+    def stop_loss_at(self, episodes: jax.Array) -> jax.Array:
+        """The stop loss's weight after `episodes` training episodes: stop_loss_coef, falling linearly to 0 at
+        stop_loss_decay_episodes and 0 after; held where that is 0 (stop_loss_coef to the bit, by a select)."""
+        d = self.stop_loss_decay_episodes
+        share = jnp.minimum(episodes.astype(jnp.float32) / jnp.maximum(d, 1.0), 1.0)
+        return jnp.where(d > 0, self.stop_loss_coef * (1.0 - share), self.stop_loss_coef)
 
     def on(self, env_params: E.EnvParams) -> E.EnvParams:
         """The environment arrays with the traced settings of the environment."""
@@ -298,7 +307,8 @@ def make_train(static: StaticConfig):
             adv, returns = sg(gae(tr["reward"], sg(values), next_values, tr["done"], hp.gamma, hp.gae_tau))
             loss, (pg, vl, entropy) = a2c_loss(tr["logits"], values, tr["action"], adv, returns, hp.value_coef,
                                                hp.entropy_coef, hp.entropy_floor, hp.entropy_floor_coef,
-                                               tr.get("in_view"), hp.stop_loss_coef, hp.stop_out_of_view_weight)
+                                               tr.get("in_view"), hp.stop_loss_at(runner.episodes),
+                                               hp.stop_out_of_view_weight)
             return loss, (r, acc, pg, vl, entropy, bufs)
 
         taps, bufs0 = None, None
