@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from zson_jax import env as E
 from zson_jax import learning as Lr
 from zson_jax.bench import make_env_loop
+from zson_jax.loop import member_hparams
 from zson_jax.scenes import load_bank
 from zson_jax.vocab import parse_split
 
@@ -38,8 +39,8 @@ def compiled_call(what: str, num_envs: int, matmul_dtype: str, rollout_steps: in
         hp = Lr.HParams.make()
         if members > 1:  # as loop.compile_program builds a sweep's program
             keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(members))
-            hp = jax.tree.map(lambda x: jnp.stack([x] * members), hp)
-            init, chunk = jax.vmap(init, in_axes=(0, 0, None)), jax.vmap(chunk, in_axes=(0, 0, None))
+            hp, axes = member_hparams([hp] * members)  # shared settings unbatched, as the sweep passes them
+            init, chunk = jax.vmap(init, in_axes=(0, axes, None)), jax.vmap(chunk, in_axes=(0, axes, None))
             args = (jax.jit(init)(keys, hp, ep), hp, ep)
         else:
             args = (jax.jit(init)(jax.random.PRNGKey(0), hp, ep), hp, ep)

@@ -114,6 +114,24 @@ def test_custom_splits_in_a_sweep_use_semicolons():
     assert [len(g) for g in groups] == [2, 2]  # the training scenes' table changes shape: a program each
 
 
+def test_settings_all_members_share_are_one_unbatched_value():
+    import chex
+    import jax.numpy as jnp
+
+    from zson_jax import learning as Lr
+    from zson_jax import loop
+
+    hps = [Lr.HParams.make(lr=lr, vocab_targets=0.5, hide_target=h) for lr, h in ((1e-3, 0.25), (7e-4, 0.25),
+                                                                                   (1e-3, 0.5))]
+    hp, axes = loop.member_hparams(hps)
+    # the differing ones stacked in member order, the shared ones once (a branch on them stays a branch)
+    assert axes.lr == 0 and axes.hide_target == 0 and axes.vocab_targets is None and axes.entropy_coef is None
+    chex.assert_trees_all_equal(hp.lr, jnp.asarray([1e-3, 7e-4, 1e-3], jnp.float32))
+    chex.assert_trees_all_equal(hp.hide_target, jnp.asarray([0.25, 0.25, 0.5], jnp.float32))
+    chex.assert_shape((hp.vocab_targets, hp.partial_reward), ((), ()))
+    assert float(hp.vocab_targets) == 0.5 and bool(hp.partial_reward)
+
+
 def test_memory_refusal_before_anything_is_written(tmp_path, monkeypatch):
     from zson_jax import loop
 

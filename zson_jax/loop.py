@@ -85,6 +85,19 @@ def _avals(*trees):
                  for t in trees)
 
 
+def member_hparams(hps: list[Lr.HParams]):
+    """The members' traced settings for their vmapped program and its in_axes: stacked (axis 0) where they
+    differ, one unbatched value where all members share it. A branch on a shared setting (env._with_vocab on
+    vocab_targets, the row shuffle on shuffle_rows) then stays a branch: on a batched predicate vmap makes it a
+    select of both sides that first copies every operand, the scene tables included, once per member."""
+    def same(*x):
+        return all(np.array_equal(np.asarray(x[0]), np.asarray(y)) for y in x[1:])
+
+    hp = jax.tree.map(lambda *x: jnp.asarray(x[0]) if same(*x) else jnp.stack(x), *hps)
+    axes = jax.tree.map(lambda *x: None if same(*x) else 0, *hps)
+    return hp, axes
+
+
 def compile_program(cfgs: list[TrainConfig], vmapped: bool, ex: Experiment | None = None, what: str = "") -> Program:
     """Build the experiment and compile its update call from the shapes alone (`jax.eval_shape`), so that the
     memory it needs is known before a byte of the runner exists. With `what` (the program's name in the error
@@ -92,21 +105,22 @@ def compile_program(cfgs: list[TrainConfig], vmapped: bool, ex: Experiment | Non
     ex = ex or Experiment(cfgs[0])
     if vmapped:
         keys = jnp.stack([jax.random.PRNGKey(c.seed) for c in cfgs])
-        hp = jax.tree.map(lambda *x: jnp.stack(x), *[hparams(c) for c in cfgs])
+        hp, hp_axes = member_hparams([hparams(c) for c in cfgs])
     else:
-        keys, hp = jax.random.PRNGKey(cfgs[0].seed), ex.hp
-    # ex.init and ex.chunk are functions of ex.static alone (the scene arrays are arguments)
+        keys, hp, hp_axes = jax.random.PRNGKey(cfgs[0].seed), ex.hp, None
+    # ex.init and ex.chunk are functions of ex.static alone (the scene arrays are arguments); the avals of hp
+    # tell which settings are batched
     key = (ex.static, vmapped, len(cfgs), ex.cfg.devices, ex.cfg.num_processes,  # the two fix sharded(cfg)
            _avals(keys, hp, ex.env_params))
     init, compiled, need = _PROGRAMS.pop(key, (None, None, 0))
     if init is None:
-        init = jax.jit(jax.vmap(ex.init, in_axes=(0, 0, None))) if vmapped else jax.jit(ex.init)
+        init = jax.jit(jax.vmap(ex.init, in_axes=(0, hp_axes, None))) if vmapped else jax.jit(ex.init)
     shapes = jax.eval_shape(init, keys, hp, ex.env_params)
     if what and not sharded(ex.cfg):  # hopeless sizes fail in a second rather than after the compile
         check_memory(sum(s.size * s.dtype.itemsize for s in jax.tree.leaves(shapes)), what, "its training state alone")
     t0 = time.perf_counter()
     if compiled is None:
-        chunk = jax.jit(jax.vmap(ex.chunk, in_axes=(0, 0, None))) if vmapped else jax.jit(ex.chunk)
+        chunk = jax.jit(jax.vmap(ex.chunk, in_axes=(0, hp_axes, None))) if vmapped else jax.jit(ex.chunk)
         if sharded(ex.cfg):  # compiled for the sharded layout the run will use
             shardings = Lr.runner_shardings(shapes, Lr.data_mesh(ex.cfg.devices or None))
             shapes = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, shardings)
