@@ -75,6 +75,8 @@ def assert_user_error(r, msg):
     (["stop_loss_decay_episodes=300000"], "stop_loss_decay_episodes=300000 schedules the stop loss's weight; "
      "stop_loss_coef=0 turns that loss off"),
     (["stop_loss_coef=0.1", "stop_loss_decay_episodes=-5"], "stop_loss_decay_episodes=-5: must not be negative"),
+    (["adam_eps=0"], "adam_eps=0.0: must be positive and finite"),
+    (["adam_eps=nan"], "adam_eps=nan: must be positive and finite"),
     (["eval_scenes=vall"], "eval_scenes='vall': must be one of test, val (or both, as val+test) (did you mean: val"),
     (["eval_scenes=val+val"], "eval_scenes='val+val': must be one of test, val (or both, as val+test)"),
     (["model=ssnt"], "unknown model 'ssnt': models are ssnet, zs_baseline, mjolnir, random"),

@@ -355,6 +355,22 @@ def test_learning_rate_schedule(small_update):
     assert any(np.any(a != b) for a, b in zip(jax.tree.leaves(r3.params), jax.tree.leaves(r.params)))
 
 
+def test_adam_eps_traced_equals_the_constant_and_smaller_moves_the_lstm_further(small_update):
+    """adam_eps is traced: at its default 1e-3 the optimizer's update is the released constant's to the bit; on the
+    batch means most LSTM entries have sqrt(nu) below 1e-3 (docs/training.md), so a smaller eps moves them further."""
+    update, r, ep = small_update
+    g = jax.tree.map(lambda x: jax.random.normal(jax.random.PRNGKey(1), x.shape) * 1e-4, r.params)
+    fixed = jax.jit(lambda: Lr.optimizer(100.0).update(g, r.opt_state, r.params))()
+    traced = jax.jit(lambda e: Lr.optimizer(100.0, e).update(g, r.opt_state, r.params))(jnp.float32(1e-3))
+    chex.assert_trees_all_equal(traced, fixed)
+    r1, _ = update(r, Lr.HParams.make(lr=1e-3), ep)
+    r2, _ = update(r, Lr.HParams.make(lr=1e-3, adam_eps=1e-5), ep)
+    k0 = np.asarray(r.params["params"]["lstm"]["kernel"])
+    d1 = np.abs(np.asarray(r1.params["params"]["lstm"]["kernel"]) - k0)
+    d2 = np.abs(np.asarray(r2.params["params"]["lstm"]["kernel"]) - k0)
+    assert d2.sum() > 2 * d1.sum(), (d1.sum(), d2.sum())
+
+
 def test_traced_settings_reach_the_environment_and_the_config(small):
     """Every HParams field that the environment reads is copied onto its arrays by `on`, run.hparams fills each
     field from the TrainConfig key of its name, and the sweep traces each: a setting added to one place and not

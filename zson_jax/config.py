@@ -53,6 +53,7 @@ class TrainConfig:
     entropy_floor_coef: float = 0.1  # what the bonus's weight rises by below entropy_floor
     value_coef: float = 0.5  # weight of the value loss
     max_grad_norm: float = 100.0  # global gradient-norm clip
+    adam_eps: float = 1e-3  # Adam's epsilon (the released 1e-3; on batch means it damps most of the LSTM's updates)
     updates_per_call: int = 20  # updates per compiled call (one progress-bar tick)
     checkpoint_every: int = 200  # updates between checkpoints
     eval_every: int = 0  # training episodes between evaluations; 0: only at the end
@@ -91,7 +92,8 @@ LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "",
                    "entropy_floor_coef": 0.1, "shuffle_rows": 0.0, "hidden_partial_reward": True,
                    "holdout_val": False, "failed_done_reward": 0.0, "train_max_steps": 30,
                    "detect_distance": 1.5, "vocab_targets": 0.0, "hidden_max_steps": 0,
-                   "stop_loss_coef": 0.0, "stop_out_of_view_weight": 1.0, "stop_loss_decay_episodes": 0}
+                   "stop_loss_coef": 0.0, "stop_out_of_view_weight": 1.0, "stop_loss_decay_episodes": 0,
+                   "adam_eps": 1e-3}
 
 
 def from_saved(saved: dict) -> dict:
@@ -258,6 +260,9 @@ def validate(cfg):
         v = getattr(cfg, k, 0)
         if not v >= 0:  # NaN too, before a compile that would end in NaN
             raise UserError(f"{k}={v}: must not be negative" + ("" if v == v else ", nor NaN"))
+    if hasattr(cfg, "adam_eps") and not (0 < cfg.adam_eps < float("inf")):
+        raise UserError(f"adam_eps={cfg.adam_eps}: must be positive and finite (Adam divides by sqrt(nu) + adam_eps, "
+                        f"and nu is 0 for a parameter that has had no gradient)")
     for k in ("eval_scenes", "scenes"):
         from zson_jax.vocab import SCENE_SETS, eval_scene_sets
 

@@ -84,18 +84,20 @@ class HParams:
     stop_loss_coef: jax.Array  # () weight of the supervised stop loss (a2c_loss)
     stop_out_of_view_weight: jax.Array  # () weight of its out-of-view steps (stop_loss)
     stop_loss_decay_episodes: jax.Array  # () training episodes over which that weight falls linearly to 0 (0: held)
+    adam_eps: jax.Array  # () Adam's epsilon (optimizer)
 
     @classmethod
     def make(cls, lr=7e-4, entropy_coef=0.01, value_coef=0.5, gamma=0.99, gae_tau=1.0, partial_reward_scale=1.0,
              partial_reward=True, hide_target=0.0, lr_final_scale=1.0, lr_decay_episodes=900_000, entropy_floor=0.0,
              entropy_floor_coef=0.1, shuffle_rows=0.0, hidden_partial_reward=True, failed_done_reward=0.0,
-             vocab_targets=0.0, stop_loss_coef=0.0, stop_out_of_view_weight=1.0, stop_loss_decay_episodes=0):
+             vocab_targets=0.0, stop_loss_coef=0.0, stop_out_of_view_weight=1.0, stop_loss_decay_episodes=0,
+             adam_eps=1e-3):
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(f(lr), f(entropy_coef), f(value_coef), f(gamma), f(gae_tau), f(partial_reward_scale),
                    jnp.asarray(partial_reward, bool), f(hide_target), f(lr_final_scale), f(lr_decay_episodes),
                    f(entropy_floor), f(entropy_floor_coef), f(shuffle_rows),
                    jnp.asarray(hidden_partial_reward, bool), f(failed_done_reward), f(vocab_targets),
-                   f(stop_loss_coef), f(stop_out_of_view_weight), f(stop_loss_decay_episodes))
+                   f(stop_loss_coef), f(stop_out_of_view_weight), f(stop_loss_decay_episodes), f(adam_eps))
 
     def lr_at(self, episodes: jax.Array) -> jax.Array:
         """The learning rate after `episodes` training episodes: lr, falling linearly to lr x lr_final_scale at
@@ -135,9 +137,10 @@ class Runner:
 WEIGHT_GRADS = ("hoisted", "per_step")
 
 
-def optimizer(max_grad_norm):
-    # Adam with amsgrad, eps 1e-3, as released; the learning rate is applied outside so that it can be traced.
-    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.scale_by_amsgrad(eps=1e-3))
+def optimizer(max_grad_norm, eps=1e-3):
+    # Adam with amsgrad, eps 1e-3 as released (a traced HParams.adam_eps in training: the state does not depend on
+    # it); the learning rate is applied outside so that it can be traced.
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.scale_by_amsgrad(eps=eps))
 
 
 def where_rows(mask, new, old):
@@ -199,7 +202,7 @@ def make_train(static: StaticConfig):
     if not spec.trainable:
         raise ValueError(f"model {spec.name!r} has no parameters to train")
     model = spec.build(static.model_options)
-    tx = optimizer(static.max_grad_norm)
+    tx = optimizer(static.max_grad_norm)  # for the state (init); each update builds it with the traced adam_eps
     N, T = static.num_envs, static.rollout_steps
     ecfg = model_env(static.env, spec)
     for limit in (ecfg.max_steps, ecfg.hidden_max_steps or ecfg.max_steps):
@@ -318,7 +321,7 @@ def make_train(static: StaticConfig):
             runner.params, taps, bufs0)
         if taps is not None:
             grads = {**grads, "params": hoisted_weight_grads(grads["params"], xh, dz)}
-        updates, opt_state = tx.update(grads, runner.opt_state, runner.params)
+        updates, opt_state = optimizer(static.max_grad_norm, hp.adam_eps).update(grads, runner.opt_state, runner.params)
         lr = hp.lr_at(runner.episodes)
         params = optax.apply_updates(runner.params, jax.tree.map(lambda u: -lr * u, updates))
         r = r.replace(params=params, opt_state=opt_state, updates=runner.updates + 1,

@@ -34,7 +34,7 @@ from zson_jax.vocab import SPLITS  # noqa: E402
 TRACED = ("seed", "lr", "entropy_coef", "value_coef", "gamma", "gae_tau", "partial_reward_scale", "partial_reward",
           "hide_target", "lr_final_scale", "lr_decay_episodes", "entropy_floor", "entropy_floor_coef", "shuffle_rows",
           "hidden_partial_reward", "failed_done_reward", "vocab_targets", "stop_loss_coef",
-          "stop_out_of_view_weight", "stop_loss_decay_episodes")
+          "stop_out_of_view_weight", "stop_loss_decay_episodes", "adam_eps")
 SINGLE = ("out_dir", "resume")  # keys of the sweep itself: one value
 NOT_PROGRAM = set(TRACED) | set(SINGLE) | {"preset"}  # keys that do not separate programs
 ASSUMED_EPISODE_STEPS = 20  # for the wall-time estimate: training episodes run 6-25 steps in the records
