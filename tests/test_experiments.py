@@ -1,0 +1,86 @@
+"""The campaign scripts of experiments/: each study's command, under today's defaults, still gives the config its
+committed record ran with (so a stopped campaign resumes and a rerun reproduces it), and each final run is a
+valid sweep."""
+
+import json
+import os
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from zson_jax.config import RUN_INDEPENDENT, TrainConfig, from_saved, parse_overrides, to_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "experiments" / "results"
+
+
+def command(script: str, *args: str, module: str = "zson_jax.sweep") -> list[str]:
+    """The key=value arguments of the `module` run that `script` would start (PY=echo prints them instead)."""
+    out = subprocess.run(["bash", str(ROOT / "experiments" / script), *args], env={**os.environ, "PY": "echo"},
+                         capture_output=True, text=True, check=True).stdout.split()
+    assert out[:2] == ["-m", module], out[:3]
+    return out[2:]
+
+
+def member(argv: list[str], seed: str):
+    """One member of the sweep `argv` (seed=a,b,c as seed=`seed`), built as the sweep builds it."""
+    return parse_overrides(TrainConfig, [a if not a.startswith("seed=") else f"seed={seed}" for a in argv])
+
+
+def studies(script: str) -> list[str]:
+    return re.findall(r"^  ([a-z0-9_|]+)\)", (ROOT / "experiments" / script).read_text(), re.M)
+
+
+def test_each_recorded_study_gives_its_records_config():
+    # matmul_dtype=auto resolves by the machine (a resumed run keeps its own), the rest says how or where it runs
+    skip = RUN_INDEPENDENT | {"preset", "matmul_dtype"}
+    checked = 0
+    for study in studies("recipe_900k.sh"):
+        for split in ("14_8", "18_4"):
+            saved = sorted((RESULTS / f"recipe_{split}_{study}").glob("seed=*/config.json"))
+            if not saved:
+                continue
+            argv = command("recipe_900k.sh", study, "0", "/tmp/unused", split)
+            rec = from_saved(json.loads(saved[0].read_text()))
+            now = to_dict(member(argv, str(rec["seed"])))
+            diff = {k: (rec.get(k), v) for k, v in now.items() if k not in skip and rec.get(k) != v}
+            assert not diff, f"recipe_900k.sh {study} {split} no longer gives {saved[0]}: {diff}"
+            checked += 1
+    assert checked >= 40  # the committed records (r9-r48 on one or both splits)
+
+
+@pytest.mark.parametrize("run", ["ssnet", "ssnet_pr_off", "ssnet_sa_pr_off", "zs_baseline", "mjolnir"])
+def test_final_runs_are_the_paper_protocol(run):
+    assert run in "|".join(studies("final_900k.sh")).split("|")
+    argv = command("final_900k.sh", run, "0", "/tmp/unused", "18_4", "2", module="zson_jax.train")
+    c = parse_overrides(TrainConfig, argv)
+    assert (c.seed, c.out_dir, c.split, c.resume) == (2, f"/tmp/unused/final_18_4_{run}/seed=2", "18_4", False)
+    assert (c.holdout_val, c.total_episodes, c.eval_every, c.eval_scenes, c.eval_episodes_per_room) == \
+        (False, 900_000, 100_000, "test", 500)
+    assert c.model == (run if run in ("zs_baseline", "mjolnir") else "ssnet")
+    assert (c.self_attention, c.partial_reward) == {"ssnet_pr_off": (True, False),
+                                                    "ssnet_sa_pr_off": (False, False)}.get(run, (True, True))
+    # SSNet's runs are the default recipe; the baselines' are it with SSNet's own episodes neutral (r11's)
+    default = TrainConfig()
+    keys = ("lr", "lr_final_scale", "lr_decay_episodes", "entropy_floor", "num_envs", "rollout_steps",
+            "stop_loss_coef")
+    assert all(getattr(c, k) == getattr(default, k) for k in keys)
+    ssnet_own = (c.hide_target, c.hidden_partial_reward, c.vocab_targets)
+    assert ssnet_own == ((0.0, True, 0.0) if c.model != "ssnet" else
+                         (default.hide_target, default.hidden_partial_reward, default.vocab_targets))
+
+
+def test_final_run_resumes_where_it_has_a_config(tmp_path):
+    out = tmp_path / "final_14_8_ssnet" / "seed=0"
+    out.mkdir(parents=True)
+    (out / "config.json").write_text("{}")
+    argv = command("final_900k.sh", "ssnet", "0", str(tmp_path), "14_8", module="zson_jax.train")
+    assert parse_overrides(TrainConfig, argv).resume is True
+
+
+def test_final_run_refuses_an_unknown_run():
+    r = subprocess.run(["bash", str(ROOT / "experiments" / "final_900k.sh"), "ssnet_typo"],
+                       env={**os.environ, "PY": "echo"}, capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.strip().startswith("error: unknown run ssnet_typo"), r.stderr
