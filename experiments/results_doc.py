@@ -250,6 +250,94 @@ def curve_tables(res: Path) -> list[str]:
     return lines
 
 
+# experiments/final_900k.sh's runs, as the paper's tables name them (Table 3's rows on 18_4).
+FINAL_RUNS = {"ssnet": "SSNet", "zs_baseline": "ZS-Baseline", "mjolnir": "MJOLNIR-o",
+              "ssnet_pr_off": "SSNet, SA on, PR off", "ssnet_sa_pr_off": "SSNet, SA off, PR off"}
+FINAL_SPLITS = ("14_8", "18_4", "normal")
+# The paper's Table 3 (18_4, unseen classes; SPEC section 8), in PAPER's order: unseen SR, SPL at L>=1, at L>=5.
+PAPER_ABLATIONS = {"SSNet, SA on, PR off": (27.9, 8.2, 12.1, 4.8, None, None, None, None),
+                   "SSNet, SA off, PR off": (20.3, 4.5, 10.7, 4.3, None, None, None, None)}
+
+
+def final_tables(res: Path) -> list[str]:
+    """The paper's tables from experiments/final_900k.sh's records, experiments/results/final_<split>_<run>/
+    seed=N/ (one `python -m zson_jax.train` run each): per split and run, the mean over the finished seeds and
+    each seed's L>=1 SR / SPL at 900,000 episodes beside the paper's; then each seed's unseen SR at every
+    evaluation, its end over its best, and issue 12's acceptance for SSNet."""
+    recs = {}
+    for split in FINAL_SPLITS:
+        for run in FINAL_RUNS:
+            seeds = sorted(d for d in (res / f"final_{split}_{run}").glob("seed=*") if (d / "eval.json").exists())
+            if seeds:
+                recs[split, run] = seeds
+    if not recs:
+        return []
+    lines = ["## The paper's tables at 900,000 episodes (experiments/final_900k.sh)", "",
+             "Each row's runs: `experiments/final_900k.sh RUN CORE RUNS SPLIT SEED`, one seed a process, trained on "
+             "all 80 training scenes (holdout_val=false) at the default recipe, evaluated on the 40 test scenes "
+             "(eval.json: 2,000 episodes per class group). SR / SPL in percent at L>=1: the mean over the seeds "
+             "finished so far, then each seed's (0 / 1 / 2).", ""]
+    for split in FINAL_SPLITS:
+        rows = [(run, recs[split, run]) for run in FINAL_RUNS if (split, run) in recs]
+        if not rows:
+            continue
+        lines += [f"### Split {split}", "", "| model | seeds | unseen SR | unseen SPL | seen SR | seen SPL | "
+                  "minutes per seed |", "|---|---|---|---|---|---|---|"]
+        curves = []
+        for run, seeds in rows:
+            evs = [json.loads((d / "eval.json").read_text()) for d in seeds]
+            cells = []
+            for g in ("unseen", "seen"):
+                for m in ("SR", "SPL"):
+                    vals = [e[g]["L>=1"][m] for e in evs if e.get(g)]
+                    cells.append(f"{statistics.mean(vals):.1f} ({' / '.join(f'{v:.1f}' for v in vals)})"
+                                 if vals else "-")
+            mins = [update_minutes(d / "timing.jsonl")[0] for d in seeds if (d / "timing.jsonl").exists()]
+            names = ", ".join(d.name.split("=")[1] for d in seeds)
+            minutes = f"{statistics.mean(mins):.0f}" if mins else "-"
+            lines.append(f"| {FINAL_RUNS[run]} | {names} | " + " | ".join(cells) + f" | {minutes} |")
+            curves.append((run, seeds, evs))
+        paper_rows = {**PAPER.get(split, {}), **(PAPER_ABLATIONS if split == "18_4" else {})}
+        for label, v in paper_rows.items():
+            if label in FINAL_RUNS.values():
+                lines.append(f"| {label} (paper) | | " + " | ".join("-" if x is None else f"{x}" for x in
+                                                                   (v[0], v[1], v[4], v[5])) + " | |")
+        lines.append("")
+        for run, seeds, evs in curves:
+            paper = paper_rows.get(FINAL_RUNS[run])
+            if not evs[0].get("unseen"):  # the normal split: no unseen classes, so no curve of them
+                continue
+            first = [r for r in map(json.loads, (seeds[0] / "metrics.jsonl").read_text().splitlines()) if "eval" in r]
+            at = [r["episodes"] for r in first]
+            lines += [f"{FINAL_RUNS[run]} on {split}, unseen SR at each evaluation during training (test scenes, "
+                      f"{first[-1]['eval']['unseen']['episodes']:,} episodes; episodes of seed "
+                      f"{seeds[0].name.split('=')[1]}, the others within a few hundred; the last is the end's, "
+                      f"eval.json):", "",
+                      "| seed | " + " | ".join(f"{e:,}" for e in at) + " | best | end / best |",
+                      "|---|" + "---|" * (len(at) + 2)]
+            held = []
+            for d, ev in zip(seeds, evs):
+                rows_ = [json.loads(ln) for ln in (d / "metrics.jsonl").read_text().splitlines()]
+                srs = [r["eval"]["unseen"]["SR"] for r in rows_ if "eval" in r]
+                assert srs[-1] == ev["unseen"]["L>=1"]["SR"], d  # the end's evaluation is the last one's
+                best = max(srs)
+                lines.append(f"| {d.name.split('=')[1]} | " + " | ".join(f"{x:.1f}" for x in srs)
+                             + f" | {best:.1f} | {srs[-1] / best:.2f} |")
+                if paper:
+                    seen = ev["seen"]["L>=1"]["SR"]
+                    fails = ([f"unseen {srs[-1]:.1f} < {paper[0]}"] * (srs[-1] < paper[0])
+                             + [f"seen {seen:.1f} < {paper[4]}"] * (paper[4] is not None and seen < paper[4])
+                             + [f"end / best {srs[-1] / best:.2f} < 0.9"] * (srs[-1] < 0.9 * best))
+                    held.append((d.name.split("=")[1], fails))
+            lines.append("")
+            if run == "ssnet" and held:
+                lines += [f"Issue 12's acceptance on {split} (each of seeds 0, 1 and 2 at the end at least the paper's "
+                          f"SR on both groups, and an unseen SR of at least 90% of its best evaluation): "
+                          f"{sum(not f for _, f in held)} of {len(held)} finished seeds hold"
+                          + "".join(f"; seed {s}: " + ", ".join(f) for s, f in held if f) + ".", ""]
+    return lines
+
+
 def chosen_on_val(d: Path, members) -> list[str]:
     """The release's protocol with the validation scenes in place of the test scenes: per seed, the evaluation
     (every eval_every episodes, and the end) whose validation unseen SR is best, and its test SR. Only for
@@ -383,6 +471,7 @@ def main(argv):
     summary = res / "RECIPE_SUMMARY.md"  # the recipe study's conclusions so far, written by its author
     if summary.exists():
         lines += [summary.read_text().strip(), ""]
+    lines += final_tables(res)
     lines += curve_tables(res)
     lines += recipe_tables(res)
     lines += sweep_tables(res)
