@@ -84,3 +84,23 @@ def test_final_run_refuses_an_unknown_run():
     r = subprocess.run(["bash", str(ROOT / "experiments" / "final_900k.sh"), "ssnet_typo"],
                        env={**os.environ, "PY": "echo"}, capture_output=True, text=True)
     assert r.returncode == 2 and r.stderr.strip().startswith("error: unknown run ssnet_typo"), r.stderr
+
+
+def test_final_tables_show_each_seed_beside_the_paper(tmp_path):
+    import shutil
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import results_doc
+
+    rec = RESULTS / "recipe_18_4_r46"  # a committed 900,000-episode record stands in for a final run's seeds
+    for s in (0, 2):
+        shutil.copytree(rec / f"seed={s}", tmp_path / "final_18_4_ssnet" / f"seed={s}")
+    ev = [json.loads((rec / f"seed={s}" / "eval.json").read_text()) for s in (0, 2)]
+    lines = results_doc.final_tables(tmp_path)
+    row = next(ln for ln in lines if ln.startswith("| SSNet | 0, 2 |"))
+    sr = [e["unseen"]["L>=1"]["SR"] for e in ev]
+    assert f"{(sr[0] + sr[1]) / 2:.1f} ({sr[0]:.1f} / {sr[1]:.1f})" in row
+    assert "| SSNet (paper) | | 28.6 | 9.0 | 59.0 | 19.7 | |" in lines
+    verdict = next(ln for ln in lines if ln.startswith("Issue 12's acceptance on 18_4"))
+    assert "0 of 2 finished seeds hold" in verdict and f"seed 0: unseen {sr[0]:.1f} < 28.6" in verdict
