@@ -259,7 +259,7 @@ PAPER_ABLATIONS = {"SSNet, SA on, PR off": (27.9, 8.2, 12.1, 4.8, None, None, No
                    "SSNet, SA off, PR off": (20.3, 4.5, 10.7, 4.3, None, None, None, None)}
 
 
-def final_tables(res: Path) -> list[str]:
+def final_tables(res: Path, img_dir: Path = ROOT / "docs" / "img") -> list[str]:
     """The paper's tables from experiments/final_900k.sh's records, experiments/results/final_<split>_<run>/
     seed=N/ (one `python -m zson_jax.train` run each): per split and run, the mean over the finished seeds and
     each seed's L>=1 SR / SPL at 900,000 episodes beside the paper's; then each seed's unseen SR at every
@@ -282,7 +282,7 @@ def final_tables(res: Path) -> list[str]:
         if not rows:
             continue
         lines += [f"### Split {split}", "", "| model | seeds | unseen SR | unseen SPL | seen SR | seen SPL | "
-                  "minutes per seed |", "|---|---|---|---|---|---|---|"]
+                  "update minutes per seed |", "|---|---|---|---|---|---|---|"]
         curves = []
         for run, seeds in rows:
             evs = [json.loads((d / "eval.json").read_text()) for d in seeds]
@@ -309,7 +309,12 @@ def final_tables(res: Path) -> list[str]:
                 continue
             first = [r for r in map(json.loads, (seeds[0] / "metrics.jsonl").read_text().splitlines()) if "eval" in r]
             at = [r["episodes"] for r in first]
-            lines += [f"{FINAL_RUNS[run]} on {split}, unseen SR at each evaluation during training (test scenes, "
+            img = img_dir / f"final_{split}_{run}.png"
+            from zson_jax.plot import main as plot
+
+            plot([f"run_dir={d}" for d in seeds] + [f"out={img}"])
+            lines += [f"![final_{split}_{run}](img/{img.name})", "",
+                      f"{FINAL_RUNS[run]} on {split}, unseen SR at each evaluation during training (test scenes, "
                       f"{first[-1]['eval']['unseen']['episodes']:,} episodes; episodes of seed "
                       f"{seeds[0].name.split('=')[1]}, the others within a few hundred; the last is the end's, "
                       f"eval.json):", "",

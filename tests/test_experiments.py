@@ -97,7 +97,8 @@ def test_final_tables_show_each_seed_beside_the_paper(tmp_path):
     for s in (0, 2):
         shutil.copytree(rec / f"seed={s}", tmp_path / "final_18_4_ssnet" / f"seed={s}")
     ev = [json.loads((rec / f"seed={s}" / "eval.json").read_text()) for s in (0, 2)]
-    lines = results_doc.final_tables(tmp_path)
+    lines = results_doc.final_tables(tmp_path, img_dir=tmp_path)
+    assert (tmp_path / "final_18_4_ssnet.png").stat().st_size > 0 and "![final_18_4_ssnet](img/final_18_4_ssnet.png)" in lines
     row = next(ln for ln in lines if ln.startswith("| SSNet | 0, 2 |"))
     sr = [e["unseen"]["L>=1"]["SR"] for e in ev]
     assert f"{(sr[0] + sr[1]) / 2:.1f} ({sr[0]:.1f} / {sr[1]:.1f})" in row
