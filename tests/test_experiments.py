@@ -105,3 +105,21 @@ def test_final_tables_show_each_seed_beside_the_paper(tmp_path):
     assert "| SSNet (paper) | | 28.6 | 9.0 | 59.0 | 19.7 | |" in lines
     verdict = next(ln for ln in lines if ln.startswith("Issue 12's acceptance on 18_4"))
     assert "0 of 2 finished seeds hold" in verdict and f"seed 0: unseen {sr[0]:.1f} < 28.6" in verdict
+
+
+def test_final_campaign_runs_every_table_row_once_and_skips_finished_ones(tmp_path):
+    done = tmp_path / "final_14_8_ssnet" / "seed=0"
+    done.mkdir(parents=True)
+    (done / "eval.json").write_text("{}")
+    out = subprocess.run(["bash", str(ROOT / "experiments" / "final_campaign.sh"), str(tmp_path), "0"],
+                         env={**os.environ, "PY": "echo"}, capture_output=True, text=True, check=True).stdout
+    jobs = [tuple(ln.split(": ")[1].replace(" seed ", " ").split()) for ln in out.splitlines() if ": " in ln
+            and "nothing left" not in ln]
+    expected = {(r, s, str(k)) for k in range(3) for r, s in
+                [("ssnet", "14_8"), ("ssnet", "18_4"), ("ssnet_pr_off", "18_4"), ("ssnet_sa_pr_off", "18_4")]
+                + [(m, s) for m in ("zs_baseline", "mjolnir") for s in ("14_8", "18_4")]
+                + [(m, "normal") for m in ("ssnet", "zs_baseline", "mjolnir")]} - {("ssnet", "14_8", "0")}
+    assert len(jobs) == len(set(jobs)) and set(jobs) == expected
+    assert jobs[:2] == [("ssnet", "18_4", "0"), ("ssnet", "14_8", "1")]  # SSNet's seeds first, both splits
+    log = (tmp_path / "final_18_4_ssnet_seed0.log").read_text().split()
+    assert log[:2] == ["-m", "zson_jax.train"] and f"out_dir={tmp_path}/final_18_4_ssnet/seed=0" in log

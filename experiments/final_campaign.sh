@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# All of the paper's tables as one resumable campaign: `experiments/final_campaign.sh [RUNS] [CORES]` runs
+# experiments/final_900k.sh for each (run, split, seed) below in this order, one job per core of CORES (default
+# "0 1"), each core taking the next job that has no eval.json yet and that no live process holds. Run it again
+# after a stop: finished jobs are skipped, a job stopped part way resumes from its checkpoint.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+runs=${1:-runs}
+cores=${2:-0 1}
+jobs=()
+for seed in 0 1 2; do jobs+=("ssnet 14_8 $seed" "ssnet 18_4 $seed"); done
+for run in zs_baseline mjolnir; do for split in 14_8 18_4; do for seed in 0 1 2; do jobs+=("$run $split $seed"); done; done; done
+for run in ssnet_pr_off ssnet_sa_pr_off; do for seed in 0 1 2; do jobs+=("$run 18_4 $seed"); done; done
+for run in ssnet zs_baseline mjolnir; do for seed in 0 1 2; do jobs+=("$run normal $seed"); done; done
+mkdir -p "$runs/.claims"
+
+claim() {  # the next job nobody finished or holds, claimed for this process ($1: the claimant's pid)
+  local job run split seed f
+  for job in "${jobs[@]}"; do
+    read -r run split seed <<<"$job"
+    [ -f "$runs/final_${split}_$run/seed=$seed/eval.json" ] && continue
+    f="$runs/.claims/${run}_${split}_$seed"
+    if [ -f "$f" ] && kill -0 "$(cat "$f")" 2>/dev/null; then continue; fi
+    echo "$1" >"$f"
+    echo "$job"
+    return 0
+  done
+  return 1
+}
+
+worker() {  # $1: the core
+  local job me=$BASHPID  # a claim lives as long as this worker
+  while job=$(flock "$runs/.claims" bash -c "$(declare -p jobs runs); $(declare -f claim); claim $me"); do
+    read -r run split seed <<<"$job"
+    echo "$(date -u +%FT%TZ) core $1: $run $split seed $seed"
+    experiments/final_900k.sh "$run" "$1" "$runs" "$split" "$seed" \
+      >>"$runs/final_${split}_${run}_seed$seed.log" 2>&1 || echo "$(date -u +%FT%TZ) core $1: $run $split seed $seed failed (see its log)"
+  done
+  echo "$(date -u +%FT%TZ) core $1: nothing left"
+}
+
+for core in $cores; do worker "$core" & done
+wait
