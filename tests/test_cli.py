@@ -333,6 +333,33 @@ def test_reproducible_and_guarded_out_dir(tmp_path):
 
 
 @pytest.mark.heavy(25)
+def test_a_run_directory_in_use_is_refused_until_its_process_ends(tmp_path):
+    from zson_jax.config import TrainConfig, parse_overrides, to_dict
+    from zson_jax.run import hold_out_dir, release_out_dirs
+
+    d = tmp_path / "run"
+    args = [*XLA_TINY, "total_episodes=60", f"out_dir={d}"]
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps(to_dict(parse_overrides(TrainConfig, args))))
+    before = {p.name: p.read_bytes() for p in d.iterdir()}
+    # another process holds it as hold_out_dir does: an flock on out_dir/.lock, its pid inside
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, os, sys, time; fd = os.open(sys.argv[1], "
+                               "os.O_RDWR | os.O_CREAT); fcntl.flock(fd, fcntl.LOCK_EX); os.write(fd, str(os.getpid())"
+                               ".encode()); print('held', flush=True); time.sleep(120)", str(d / ".lock")],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert_user_error(call("zson_jax.train", *args, "resume=true"),
+                          f"out_dir {d} is in use by another process (pid {holder.pid})")
+        assert {p.name: p.read_bytes() for p in d.iterdir() if p.name != ".lock"} == before  # nothing written
+    finally:
+        holder.kill()
+        holder.wait()
+    hold_out_dir(d)  # the kernel let go of the holder's lock with its process
+    assert (d / ".lock").read_text() == str(os.getpid())
+    release_out_dirs()
+
+
 def test_baseline_model_trains_and_evaluates_from_the_command_line(tmp_path):
     d = tmp_path / "mj"
     r = call("zson_jax.train", *TINY, "model=mjolnir", "total_episodes=30", f"out_dir={d}")

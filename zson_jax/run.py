@@ -337,12 +337,46 @@ def writable(out: Path):
         raise UserError(f"out_dir {out} is not writable: {e.strerror}")
 
 
+_HELD: dict[Path, int] = {}  # out_dir -> the open descriptor of its lock, held until this process ends
+
+
+def hold_out_dir(out: Path):
+    """Lock `out` for this process (an flock on out/.lock, which the kernel lets go when the process ends, however
+    it ends), so that a second run or sweep started into the same directory stops before writing anything there,
+    where it would train from the same checkpoint and interleave its files with the first's. UserError if a live
+    process holds it."""
+    import fcntl
+
+    out = out.resolve()
+    if out in _HELD:
+        return
+    writable(out)
+    fd = os.open(out / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise UserError(f"out_dir {out} is in use by another process (pid {pid}); wait for it to end or stop it, "
+                        f"or choose another out_dir")
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, str(os.getpid()).encode(), 0)
+    _HELD[out] = fd
+
+
+def release_out_dirs():
+    """Let go of every directory this process holds (hold_out_dir): a command's run is over."""
+    while _HELD:
+        os.close(_HELD.popitem()[1])
+
+
 def prepare_out_dir(cfg: TrainConfig, resumed=False) -> Path:
-    """Create or update cfg.out_dir's config.json and versions.json (`resumed`: what check_out_dir said)."""
+    """Create or update cfg.out_dir's config.json and versions.json (`resumed`: what check_out_dir said), once
+    this process holds the directory (hold_out_dir)."""
     out = Path(cfg.out_dir)
     conf = out / "config.json"
+    hold_out_dir(out)
     resumed = check_out_dir(cfg) if resumed is False else resumed
-    writable(out)
     if resumed is not None:
         atomic_write(conf, json.dumps(resumed, indent=1))
     else:

@@ -24,7 +24,7 @@ if __name__ == "__main__":  # `python -m zson_jax.train`: a Ctrl-C during the im
 from zson_jax import evaluation as EV  # noqa: E402
 from zson_jax.config import TrainConfig, parse_overrides, to_dict  # noqa: E402
 from zson_jax.loop import check_memory, compile_program, train  # noqa: E402
-from zson_jax.run import check_out_dir, check_writable, prepare_out_dir  # noqa: E402
+from zson_jax.run import check_out_dir, check_writable, hold_out_dir, prepare_out_dir, release_out_dirs  # noqa: E402
 
 
 def run(cfg: TrainConfig) -> dict:
@@ -36,6 +36,8 @@ def run(cfg: TrainConfig) -> dict:
     resumed = check_out_dir(cfg)  # a guarded or unwritable out_dir fails before the compile
     if D.is_main():
         check_writable(Path(cfg.out_dir))
+        if resumed is not None:  # a run another process is continuing fails before the compile too
+            hold_out_dir(Path(cfg.out_dir))
     what = f"num_envs={cfg.num_envs} rollout_steps={cfg.rollout_steps} model={cfg.model}"
     prog = compile_program([cfg], vmapped=False, what=what)
     check_memory(prog.memory_bytes, what)
@@ -69,7 +71,10 @@ def main(argv) -> int:
         cfg = parse_overrides(TrainConfig, argv)
         if multi:
             D.check_same(to_dict(cfg))
-        res = run(cfg)
+        try:
+            res = run(cfg)
+        finally:
+            release_out_dirs()
         return 130 if res.get("interrupted") else 0
     except KeyboardInterrupt:  # only if a library restored the default handler during set-up
         print(EARLY_INTERRUPT, file=sys.stderr)
