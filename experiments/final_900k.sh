@@ -6,7 +6,7 @@
 # decline more than the noise of the evaluations: docs/training.md, "Choosing the recipe").
 # `experiments/final_900k.sh RUN [CORE] [RUNS] [SPLIT] [SEED]`: one seed, one XLA thread pinned to CORE, into
 # RUNS/final_SPLIT_RUN/seed=SEED (defaults: runs/, 14_8, seed 0). One seed a process, not three vmapped, so that
-# each run finishes inside one working session: a run's checkpoints do not outlive its machine (docs/training.md).
+# each run finishes inside one working session: a run's checkpoints may not outlive its machine (docs/training.md).
 # Resumable: run it again with the same arguments.
 #   ssnet:            SSNet at the default recipe (study r35); Table 1 (14_8, 18_4), Table 2 (normal), Table 3's
 #                     "SA on, PR on" (18_4)
