@@ -277,6 +277,7 @@ def final_tables(res: Path, img_dir: Path = ROOT / "docs" / "img") -> list[str]:
              "all 80 training scenes (holdout_val=false) at the default recipe, evaluated on the 40 test scenes "
              "(eval.json: 2,000 episodes per class group). SR / SPL in percent at L>=1: the mean over the seeds "
              "finished so far, then each seed's (0 / 1 / 2).", ""]
+    seed_of = lambda d: d.name.split("=")[1]  # noqa: E731  (seed=N)
     for split in FINAL_SPLITS:
         rows = [(run, recs[split, run]) for run in FINAL_RUNS if (split, run) in recs]
         if not rows:
@@ -293,7 +294,7 @@ def final_tables(res: Path, img_dir: Path = ROOT / "docs" / "img") -> list[str]:
                     cells.append(f"{statistics.mean(vals):.1f} ({' / '.join(f'{v:.1f}' for v in vals)})"
                                  if vals else "-")
             mins = [update_minutes(d / "timing.jsonl")[0] for d in seeds if (d / "timing.jsonl").exists()]
-            names = ", ".join(d.name.split("=")[1] for d in seeds)
+            names = ", ".join(seed_of(d) for d in seeds)
             minutes = f"{statistics.mean(mins):.0f}" if mins else "-"
             lines.append(f"| {FINAL_RUNS[run]} | {names} | " + " | ".join(cells) + f" | {minutes} |")
             curves.append((run, seeds, evs))
@@ -307,7 +308,9 @@ def final_tables(res: Path, img_dir: Path = ROOT / "docs" / "img") -> list[str]:
             paper = paper_rows.get(FINAL_RUNS[run])
             if not evs[0].get("unseen"):  # the normal split: no unseen classes, so no curve of them
                 continue
-            first = [r for r in map(json.loads, (seeds[0] / "metrics.jsonl").read_text().splitlines()) if "eval" in r]
+            evals = [[r for r in map(json.loads, (d / "metrics.jsonl").read_text().splitlines()) if "eval" in r]
+                     for d in seeds]  # each seed's rows with an evaluation, read once
+            first = evals[0]
             at = [r["episodes"] for r in first]
             img = img_dir / f"final_{split}_{run}.png"
             from zson_jax.plot import main as plot
@@ -316,24 +319,23 @@ def final_tables(res: Path, img_dir: Path = ROOT / "docs" / "img") -> list[str]:
             lines += [f"![final_{split}_{run}](img/{img.name})", "",
                       f"{FINAL_RUNS[run]} on {split}, unseen SR at each evaluation during training (test scenes, "
                       f"{first[-1]['eval']['unseen']['episodes']:,} episodes; episodes of seed "
-                      f"{seeds[0].name.split('=')[1]}, the others within a few hundred; the last is the end's, "
+                      f"{seed_of(seeds[0])}, the others within a few hundred; the last is the end's, "
                       f"eval.json):", "",
                       "| seed | " + " | ".join(f"{e:,}" for e in at) + " | best | end / best |",
                       "|---|" + "---|" * (len(at) + 2)]
             held = []
-            for d, ev in zip(seeds, evs):
-                rows_ = [json.loads(ln) for ln in (d / "metrics.jsonl").read_text().splitlines()]
-                srs = [r["eval"]["unseen"]["SR"] for r in rows_ if "eval" in r]
+            for d, ev, rows_ in zip(seeds, evs, evals):
+                srs = [r["eval"]["unseen"]["SR"] for r in rows_]
                 assert srs[-1] == ev["unseen"]["L>=1"]["SR"], d  # the end's evaluation is the last one's
                 best = max(srs)
-                lines.append(f"| {d.name.split('=')[1]} | " + " | ".join(f"{x:.1f}" for x in srs)
+                lines.append(f"| {seed_of(d)} | " + " | ".join(f"{x:.1f}" for x in srs)
                              + f" | {best:.1f} | {srs[-1] / best:.2f} |")
                 if paper:
                     seen = ev["seen"]["L>=1"]["SR"]
                     fails = ([f"unseen {srs[-1]:.1f} < {paper[0]}"] * (srs[-1] < paper[0])
                              + [f"seen {seen:.1f} < {paper[4]}"] * (paper[4] is not None and seen < paper[4])
                              + [f"end / best {srs[-1] / best:.2f} < 0.9"] * (srs[-1] < 0.9 * best))
-                    held.append((d.name.split("=")[1], fails))
+                    held.append((seed_of(d), fails))
             lines.append("")
             if run == "ssnet" and held:
                 lines += [f"Issue 12's acceptance on {split} (each of seeds 0, 1 and 2 at the end at least the paper's "

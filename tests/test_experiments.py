@@ -1,6 +1,6 @@
 """The campaign scripts of experiments/: each study's command, under today's defaults, still gives the config its
-committed record ran with (so a stopped campaign resumes and a rerun reproduces it), and each final run is a
-valid sweep."""
+committed record ran with (so a stopped campaign resumes and a rerun reproduces it); each final run is the paper's
+protocol as one `python -m zson_jax.train` run, the campaign runs each once, and results_doc lays them out."""
 
 import json
 import os
