@@ -8,10 +8,12 @@ cd "$(dirname "$0")/.."
 runs=${1:-runs}
 cores=${2:-0 1}
 jobs=()
+# SSNet's runs first (about an hour a seed), then the baselines (several hours a seed at the recipe's 16 x 5: their
+# LSTMs read 3,648-row kernels; docs/performance.md, "The models side by side"), each seed over the splits in turn
 for seed in 0 1 2; do jobs+=("ssnet 14_8 $seed" "ssnet 18_4 $seed"); done
-for run in zs_baseline mjolnir; do for split in 14_8 18_4; do for seed in 0 1 2; do jobs+=("$run $split $seed"); done; done; done
-for run in ssnet_pr_off ssnet_sa_pr_off; do for seed in 0 1 2; do jobs+=("$run 18_4 $seed"); done; done
-for run in ssnet zs_baseline mjolnir; do for seed in 0 1 2; do jobs+=("$run normal $seed"); done; done
+for seed in 0 1 2; do jobs+=("ssnet_pr_off 18_4 $seed" "ssnet_sa_pr_off 18_4 $seed"); done
+for seed in 0 1 2; do jobs+=("ssnet normal $seed"); done
+for run in zs_baseline mjolnir; do for seed in 0 1 2; do for split in 14_8 18_4 normal; do jobs+=("$run $split $seed"); done; done; done
 mkdir -p "$runs/.claims"
 
 claim() {  # the next job nobody finished or holds, claimed for this process ($1: the claimant's pid)

@@ -121,5 +121,7 @@ def test_final_campaign_runs_every_table_row_once_and_skips_finished_ones(tmp_pa
                 + [(m, "normal") for m in ("ssnet", "zs_baseline", "mjolnir")]} - {("ssnet", "14_8", "0")}
     assert len(jobs) == len(set(jobs)) and set(jobs) == expected
     assert jobs[:2] == [("ssnet", "18_4", "0"), ("ssnet", "14_8", "1")]  # SSNet's seeds first, both splits
+    assert {r for r, *_ in jobs[:14]} == {"ssnet", "ssnet_pr_off", "ssnet_sa_pr_off"}  # then the ablations, normal
+    assert jobs[14] == ("zs_baseline", "14_8", "0")  # the baselines last, a seed of each split in turn
     log = (tmp_path / "final_18_4_ssnet_seed0.log").read_text().split()
     assert log[:2] == ["-m", "zson_jax.train"] and f"out_dir={tmp_path}/final_18_4_ssnet/seed=0" in log

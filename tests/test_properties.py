@@ -1,5 +1,6 @@
 """Property tests of the environment on the real bank: any action sequence keeps every invariant."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -303,6 +304,22 @@ def test_vocabulary_targets_share_and_lists(world, vocab_world):
         np.testing.assert_array_equal(swept_obs[m], obs)
         np.testing.assert_array_equal(swept_state.vtarget[m], state.vtarget)
     assert (swept_state.vtarget[1] >= 0).any() and (swept_state.vtarget[0] == -1).all()
+    # a run at share 0 leaves the vocabulary code out of its program (EnvParams.vocab_episodes, a static switch):
+    # 40 steps of random actions over 256 environments, auto-resets included, the same to the bit as with it
+    def walk(p):
+        def body(c, w):
+            state, _ = c
+            state, obs, reward, done, _ = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0))(
+                cfg, p, state, E.uniform_index(w[:, 0], 6), w[:, 1:])
+            return (state, obs), (reward, done)
+        w = E.random_words(jax.random.PRNGKey(3), (40, 256, 1 + E.RESET_WORDS))
+        return jax.lax.scan(body, jax.vmap(E.reset_from_words, in_axes=(None, None, 0))(cfg, p, words[:256]), w)
+
+    walk = jax.jit(walk)
+    without, with_code = jax.device_get(walk(half.replace(vocab_episodes=False))), jax.device_get(walk(half))
+    assert not half.replace(vocab_episodes=False).vocab_episodes and half.vocab_episodes
+    chex.assert_trees_all_equal(without, with_code)
+    assert without[1][1].any()  # episodes ended and restarted inside the walk
     rows, count = np.asarray(p.vocab_rows), np.asarray(p.vocab_count)
     off, n = np.asarray(b.pose_offset), np.asarray(b.num_poses)
     success = np.asarray(b.success)

@@ -85,6 +85,9 @@ class EnvParams:
     vocab_rows: jax.Array  # (S, V) the rows a vocabulary-target episode of the scene draws from, padded
     vocab_count: jax.Array  # (S,) how many
     extra: dict = struct.field(default_factory=dict)  # per-split tables of one model (ModelSpec.tables)
+    # static: whether the program holds the vocabulary targets' code; False only where no episode can draw one
+    # (a run at share 0, evaluation), which then pays nothing for them (`_with_vocab`)
+    vocab_episodes: bool = struct.field(pytree_node=False, default=True)
 
 
 @struct.dataclass
@@ -282,10 +285,11 @@ def _row_visible(params: EnvParams, pose, row=None):
 
 
 def _with_vocab(params: EnvParams, fn, x):
-    """fn(x) where the run has vocabulary targets, else x: a branch on the run's share, so that a run without
-    them pays nothing (docs/performance.md, "Environment: the observation kernel"); in a sweep, whose shares are
-    batched, it becomes a select of both sides."""
-    return jax.lax.cond(params.vocab_targets > 0, fn, lambda x: x, x)
+    """fn(x) in a program with vocabulary targets (`EnvParams.vocab_episodes`), else x; fn(x) is x to the bit in
+    an episode without one (vtarget -1). A static switch, not a lax.cond on the traced share: XLA hoists such a
+    branch out of the rollout loop, and the hoisted branch copies the 27 MB row table at every update
+    (docs/performance.md, "Environment: the observation kernel")."""
+    return fn(x) if params.vocab_episodes else x
 
 
 def vocab_cs_max(params: EnvParams, pose, vtarget, hidden=False):

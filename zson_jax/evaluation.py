@@ -212,6 +212,7 @@ def evaluate(params, model: str, opts: models.ModelOptions, env_cfg, env_params,
         opts = models.ModelOptions(num_rows=opts.num_rows)
     fn = make_evaluator(model, opts, env_cfg, trace, actions)
     ep = jax.device_put(dict(episodes))  # no conversion program per new episode count, as jnp.asarray runs
+    env_params = env_params.replace(vocab_episodes=False)  # its episodes seek the 22 targets: one program for all runs
     out = jax.device_get(fn(params, env_params, ep, jax.random.key(seed)))
     if trace:
         return np.asarray(out[0]), np.asarray(out[1]), dict(zip(("pose", "action", "reward"), map(np.asarray, out[2])))

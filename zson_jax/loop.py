@@ -87,9 +87,9 @@ def _avals(*trees):
 
 def member_hparams(hps: list[Lr.HParams]):
     """The members' traced settings for their vmapped program and its in_axes: stacked (axis 0) where they
-    differ, one unbatched value where all members share it. A branch on a shared setting (env._with_vocab on
-    vocab_targets, the row shuffle on shuffle_rows) then stays a branch: on a batched predicate vmap makes it a
-    select of both sides that first copies every operand, the scene tables included, once per member."""
+    differ, one unbatched value where all members share it. A branch on a shared setting (the row shuffle on
+    shuffle_rows) then stays a branch: on a batched predicate vmap makes it a select of both sides that first
+    copies every operand, the scene tables included, once per member."""
     def same(*x):
         return all(np.array_equal(np.asarray(x[0]), np.asarray(y)) for y in x[1:])
 
@@ -102,7 +102,9 @@ def compile_program(cfgs: list[TrainConfig], vmapped: bool, ex: Experiment | Non
     """Build the experiment and compile its update call from the shapes alone (`jax.eval_shape`), so that the
     memory it needs is known before a byte of the runner exists. With `what` (the program's name in the error
     line), a training state that alone exceeds the available memory is refused before the compile."""
-    ex = ex or Experiment(cfgs[0])
+    ex = ex or Experiment(cfgs[0], vocab_episodes=any(c.vocab_targets > 0 for c in cfgs))
+    if not ex.env_params.vocab_episodes and any(c.vocab_targets > 0 for c in cfgs):
+        raise ValueError("a member draws vocabulary targets, but the program's env_params leave their code out")
     if vmapped:
         keys = jnp.stack([jax.random.PRNGKey(c.seed) for c in cfgs])
         hp, hp_axes = member_hparams([hparams(c) for c in cfgs])

@@ -84,7 +84,7 @@ class Experiment:
     """What a config builds: the split, the model's spec, the bank's device arrays, the static config and (for a
     trainable model) the train functions."""
 
-    def __init__(self, cfg: TrainConfig, bank_info=None):
+    def __init__(self, cfg: TrainConfig, bank_info=None, vocab_episodes: bool | None = None):
         self.cfg = cfg
         self.split = parse_split(cfg.split)
         self.spec = models.get(cfg.model)
@@ -99,6 +99,9 @@ class Experiment:
         self.env_params = E.make_params(self.bank, self.split, cfg.partial_reward_scale, cfg.glove or None,
                                         tables=self.spec.tables, package=self.info.get("package"),
                                         partial_reward=cfg.partial_reward, exclude=held_out)
+        # the vocabulary targets' code only where the run (or, given, any member of its sweep program) draws them
+        self.env_params = self.env_params.replace(
+            vocab_episodes=cfg.vocab_targets > 0 if vocab_episodes is None else vocab_episodes)
         self.static = static_config(cfg, self.env_cfg)
         self.hp = hparams(cfg)
         if self.spec.trainable:

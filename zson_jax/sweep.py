@@ -179,7 +179,8 @@ def run(argv: list[str]) -> int:
     progs, need, secs = [], 0, 0.0
     for g, group in enumerate(groups):
         # programs of one split share its device arrays
-        ex = Experiment(group[0].cfg, banks[group[0].cfg.bank, group[0].cfg.detect_distance])
+        ex = Experiment(group[0].cfg, banks[group[0].cfg.bank, group[0].cfg.detect_distance],
+                        vocab_episodes=any(mb.cfg.vocab_targets > 0 for mb in group))
         what = f"program {g + 1} ({describe(group)})"
         prog = compile_program([mb.cfg for mb in group], vmapped=True, ex=ex, what=what)
         est = estimate_seconds(prog, group, gflops)
