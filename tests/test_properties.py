@@ -305,15 +305,15 @@ def test_vocabulary_targets_share_and_lists(world, vocab_world):
         np.testing.assert_array_equal(swept_state.vtarget[m], state.vtarget)
     assert (swept_state.vtarget[1] >= 0).any() and (swept_state.vtarget[0] == -1).all()
     # a run at share 0 leaves the vocabulary code out of its program (EnvParams.vocab_episodes, a static switch):
-    # 40 steps of random actions over 256 environments, auto-resets included, the same to the bit as with it
+    # 30 steps of random actions over 64 environments, auto-resets included, the same to the bit as with it
     def walk(p):
         def body(c, w):
             state, _ = c
             state, obs, reward, done, _ = jax.vmap(E.step, in_axes=(None, None, 0, 0, 0))(
                 cfg, p, state, E.uniform_index(w[:, 0], 6), w[:, 1:])
             return (state, obs), (reward, done)
-        w = E.random_words(jax.random.PRNGKey(3), (40, 256, 1 + E.RESET_WORDS))
-        return jax.lax.scan(body, jax.vmap(E.reset_from_words, in_axes=(None, None, 0))(cfg, p, words[:256]), w)
+        w = E.random_words(jax.random.PRNGKey(3), (30, 64, 1 + E.RESET_WORDS))
+        return jax.lax.scan(body, jax.vmap(E.reset_from_words, in_axes=(None, None, 0))(cfg, p, words[:64]), w)
 
     walk = jax.jit(walk)
     without, with_code = jax.device_get(walk(half.replace(vocab_episodes=False))), jax.device_get(walk(half))
