@@ -101,7 +101,7 @@ class Experiment:
                                         partial_reward=cfg.partial_reward, exclude=held_out)
         # the vocabulary targets' code only where the run (or, given, any member of its sweep program) draws them
         self.env_params = self.env_params.replace(
-            vocab_episodes=cfg.vocab_targets > 0 if vocab_episodes is None else vocab_episodes)
+            vocab_episodes=bool(cfg.vocab_targets > 0 if vocab_episodes is None else vocab_episodes))
         self.static = static_config(cfg, self.env_cfg)
         self.hp = hparams(cfg)
         if self.spec.trainable:
