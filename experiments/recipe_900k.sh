@@ -61,11 +61,15 @@
 #   r48: r35 with Adam's epsilon at 5e-5 (adam_eps=5e-5): on batch means 95% of the LSTM kernel's sqrt(nu_max) lie
 #        under the released 1e-3, where the released code's per-episode loss sums are some 20 times larger; the
 #        regime where Adam normalises each entry, rarely seen input rows included
+#   r49: r35 with the partial reward off (partial_reward=false, the paper's Table 3 ablation "PR off"): r18 judged it
+#        at 100,000 episodes of r11's recipe; at 900,000 of the default's, trained on all 80 scenes, the Table 3 run
+#        final_18_4_ssnet_pr_off's seed 0 ended at 26.3 unseen SR on the test scenes against the default's seeds'
+#        20.2-21.4: a candidate that the validation scenes alone decide on
 # Each study spells out its schedule, floor and SSNet shares (hide_target, vocab_targets: the default recipe's since
 # r35 became it), so that it keeps its settings (and resumes) whatever the defaults.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25|r26|r27|r28|r29|r30|r31|r32|r33|r34|r35|r36|r37|r38|r39|r40|r41|r42|r43|r44|r45|r46|r47|r48 [core] [runs_dir] [split]}
+study=${1:?usage: experiments/recipe_900k.sh r9|r10|r11|r12|r13|r17|r24|r25|r26|r27|r28|r29|r30|r31|r32|r33|r34|r35|r36|r37|r38|r39|r40|r41|r42|r43|r44|r45|r46|r47|r48|r49 [core] [runs_dir] [split]}
 core=${2:-0}
 runs=${3:-runs}
 split=${4:-14_8}
@@ -108,7 +112,8 @@ case "$study" in
   r46) extra="$r11 $hidden holdout_val=true vocab_targets=0.5 stop_loss_coef=0.1 stop_out_of_view_weight=10 stop_loss_decay_episodes=300000 $e50" ;;
   r47) extra="$r11 $hidden holdout_val=true vocab_targets=0.5 self_attention=false $e50" ;;
   r48) extra="$r11 $hidden holdout_val=true vocab_targets=0.5 adam_eps=5e-5 $e50" ;;
-  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27, r28, r29, r30, r31, r32, r33, r34, r35, r36, r37, r38, r39, r40, r41, r42, r43, r44, r45, r46, r47, r48)" >&2; exit 2 ;;
+  r49) extra="$r11 $hidden holdout_val=true vocab_targets=0.5 partial_reward=false $e50" ;;
+  *) echo "error: unknown study $study (r9, r10, r11, r12, r13, r17, r24, r25, r26, r27, r28, r29, r30, r31, r32, r33, r34, r35, r36, r37, r38, r39, r40, r41, r42, r43, r44, r45, r46, r47, r48, r49)" >&2; exit 2 ;;
 esac
 export XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 exec taskset -c "$core" "${PY:-.venv/bin/python}" -m zson_jax.sweep out_dir="$runs/recipe_${split}_$study" \
