@@ -102,8 +102,9 @@ def compile_program(cfgs: list[TrainConfig], vmapped: bool, ex: Experiment | Non
     """Build the experiment and compile its update call from the shapes alone (`jax.eval_shape`), so that the
     memory it needs is known before a byte of the runner exists. With `what` (the program's name in the error
     line), a training state that alone exceeds the available memory is refused before the compile."""
-    ex = ex or Experiment(cfgs[0], vocab_episodes=any(c.vocab_targets > 0 for c in cfgs))
-    if not ex.env_params.vocab_episodes and any(c.vocab_targets > 0 for c in cfgs):
+    vocab = any(c.vocab_targets > 0 for c in cfgs)
+    ex = ex or Experiment(cfgs[0], vocab_episodes=vocab)
+    if vocab and not ex.env_params.vocab_episodes:
         raise ValueError("a member draws vocabulary targets, but the program's env_params leave their code out")
     if vmapped:
         keys = jnp.stack([jax.random.PRNGKey(c.seed) for c in cfgs])

@@ -161,8 +161,7 @@ def check_resume(out: Path, members: list[Member], resume: bool):
 
 def run(argv: list[str]) -> int:
     from zson_jax.loop import check_memory, compile_program, progress_bar, train
-    from zson_jax.run import (Experiment, atomic_write, check_out_dir, check_writable, hold_out_dir, prepare_out_dir,
-                              writable)
+    from zson_jax.run import Experiment, atomic_write, check_out_dir, check_writable, hold_out_dir, prepare_out_dir
     from zson_jax.scenes import load_bank
     from zson_jax.timing import matmul_gflops
 
@@ -192,8 +191,7 @@ def run(argv: list[str]) -> int:
         need, secs = max(need, prog.memory_bytes), secs + est
     print(f"  estimated: about {secs / 60:.0f} min in all, peak memory about {need / 2**30:.2f} GiB for training "
           f"(the scene bank included)", flush=True)
-    writable(out)
-    hold_out_dir(out)  # its sweep.json; each member's directory is held by prepare_out_dir
+    hold_out_dir(out)  # its sweep.json (created if need be); each member's directory is held by prepare_out_dir
     for mb, res in zip(members, resumed):
         prepare_out_dir(mb.cfg, res)
     listing = {"command": "python -m zson_jax.sweep " + " ".join(argv),
