@@ -31,6 +31,8 @@ from zson_jax.vocab import parse_split
 def compiled_call(what: str, num_envs: int, matmul_dtype: str, rollout_steps: int = 20, attention: str = "kernel",
                   weight_grad: str = "hoisted", members: int = 1, model: str = "ssnet"):
     if what == "train" and model != "ssnet":  # a baseline's tables (view grids, graph) as the bench builds them
+        if members > 1:
+            raise SystemExit("error: members= is for SSNet's sweep program only")
         tc = TrainConfig(model=model, num_envs=num_envs, rollout_steps=rollout_steps, updates_per_call=5,
                          matmul_dtype=matmul_dtype, weight_grad=weight_grad)
         neutral_where_unused(tc, set())
