@@ -366,13 +366,49 @@ def chosen_on_val(d: Path, members) -> list[str]:
             "|---|---|---|---|---|", *rows, ""]
 
 
-def recipe_tables(res: Path) -> list[str]:
+GLANCE = "<!-- every setting at a glance -->"  # RECIPE_SUMMARY.md's marker for glance_table
+# the keys of a study's command that say where and how often, not what was trained
+NOT_A_SETTING = ("out_dir", "split", "seed", "eval_every", "eval_scenes", "eval_episodes_per_room", "resume",
+                 "total_episodes")
+
+
+def study_order(name: str) -> tuple:
+    """recipe_<split>_r<N>[_<machine>]: by split, then round, so that the rounds read in the order they ran."""
+    head, _, rest = name.partition("_r")
+    num, _, tail = rest.partition("_")
+    return (head, int(num) if num.isdigit() else 0, tail)
+
+
+def setting_keys(command: str, setting: str) -> str:
+    """What a member of a study trained with beyond its commit's defaults: the command's single-valued keys that
+    are not NOT_A_SETTING, then the member's own values of the swept ones (`setting`, "k=v, k=v")."""
+    fixed = [t for t in command.split()[3:] if "=" in t and t.split("=")[0] not in NOT_A_SETTING and "," not in t]
+    return " ".join(fixed + ([] if setting == "(one setting)" else setting.split(", ")))
+
+
+def glance_table(rows: list[dict]) -> list[str]:
+    """One row per setting of every recipe study: the issue's table (take off, final and best SR, wall time) in
+    one place, the rounds in the order they ran; each study's section below has its curves and notes."""
+    out = ["Every setting of the study at a glance (generated from experiments/results/recipe_*; validation "
+           "scenes; SR in percent, mean over the seeds; a seed takes off when its final seen SR is at least "
+           f"{TAKE_OFF:.0f}%; \"final\" is the latest evaluation where a study stopped before its end, at the "
+           "episodes given; update time of the program its seeds were vmapped in, on the CPU of its time; keys: "
+           "those its command set beyond the defaults of the commit that ran it, which its section names):", "",
+           "| study | split | keys | episodes | take off | unseen final / best | seen final / best | update time |",
+           "|---|---|---|---|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: study_order(r["study"])):
+        out.append(f"| [{r['study']}](#recipe-study-{r['study']}-validation-scenes) | {r['split']} | {r['keys']} | "
+                   f"{r['episodes']} | {r['take_off']} | {r['unseen']} | {r['seen']} | {r['minutes']:.0f} min |")
+    return out + [""]
+
+
+def recipe_tables(res: Path) -> tuple[list[str], list[dict]]:
     """Per recorded sweep whose members evaluated on the validation scenes (eval_scenes=val): per setting, the
     fraction of seeds that take off, the final and best validation SR during training (mean over seeds, and
     per seed), and the update time; with its learning curves (docs/img/<sweep>.png, one line per seed). A study
     stopped before its end (no evaluation at the end yet) is shown at its latest evaluation during training,
-    and says so."""
-    lines, without = [], []
+    and says so. Also returns those rows, one per setting, for glance_table."""
+    lines, without, glance = [], [], []
     for d in sorted(p for p in res.iterdir() if (p / "sweep.json").exists()):
         listing = json.loads((d / "sweep.json").read_text())
         groups: dict[str, list] = {}
@@ -437,6 +473,13 @@ def recipe_tables(res: Path) -> list[str]:
             lines.append(f"| {key} | {up}/{len(seeds)} | {mean(fin_u):.1f} / {mean(best_u):.1f} {per(fin_u)} | "
                          f"{mean(fin_s):.1f} / {mean(best_s):.1f} {per(fin_s)} | "
                          f"{statistics.mean(s for _, _, s, _ in seeds) / 60:.1f} min |")
+            keys = setting_keys(listing["command"], key)
+            glance.append({"study": d.name, "split": cfg["split"], "keys": f"`{keys}`" if keys else "",
+                           "episodes": (f"{cfg['total_episodes']:,}" if not reached else
+                                        f"{min(reached):,} (of {cfg['total_episodes']:,})"),
+                           "take_off": f"{up}/{len(seeds)}", "unseen": f"{mean(fin_u):.1f} / {mean(best_u):.1f}",
+                           "seen": f"{mean(fin_s):.1f} / {mean(best_s):.1f}",
+                           "minutes": statistics.mean(s for _, _, s, _ in seeds) / 60})
         lines.append("")
         if len(groups) == 1:  # one setting: its SR at every evaluation, seed by seed
             [(key, seeds)] = groups.items()
@@ -455,7 +498,7 @@ def recipe_tables(res: Path) -> list[str]:
     if without:
         lines += ["Recipe studies stopped before their first evaluation on the validation scenes (records kept, "
                   "nothing to tabulate): " + ", ".join(without) + ".", ""]
-    return lines
+    return lines, glance
 
 
 def main(argv):
@@ -475,12 +518,13 @@ def main(argv):
              "SR / SPL in percent on the 40 test scenes, the evaluation episode list of eval_seed 0.", ""]
     runs = sorted(p for p in res.iterdir() if (p / "eval.json").exists())
     lines += side_by_side(res)
+    recipes, glance = recipe_tables(res)
     summary = res / "RECIPE_SUMMARY.md"  # the recipe study's conclusions so far, written by its author
     if summary.exists():
-        lines += [summary.read_text().strip(), ""]
+        lines += [summary.read_text().strip().replace(GLANCE, "\n".join(glance_table(glance)).strip()), ""]
     lines += final_tables(res)
     lines += curve_tables(res)
-    lines += recipe_tables(res)
+    lines += recipes
     lines += sweep_tables(res)
     lines += seed_tables(runs)
     for d in runs:

@@ -125,3 +125,21 @@ def test_final_campaign_runs_every_table_row_once_and_skips_finished_ones(tmp_pa
     assert jobs[14] == ("zs_baseline", "14_8", "0")  # the baselines last, a seed of each split in turn
     log = (tmp_path / "final_18_4_ssnet_seed0.log").read_text().split()
     assert log[:2] == ["-m", "zson_jax.train"] and f"out_dir={tmp_path}/final_18_4_ssnet/seed=0" in log
+
+
+def test_glance_table_lists_each_setting_in_round_order_with_its_keys():
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import results_doc
+
+    cmd = json.loads((RESULTS / "recipe_14_8_r7" / "sweep.json").read_text())["command"]
+    assert results_doc.setting_keys(cmd, "lr=3e-4") == "num_envs=16 rollout_steps=5 lr=3e-4"  # out_dir, seed... dropped
+    row = dict(split="14_8", keys="`k=1`", episodes="900,000", take_off="3/3", unseen="20.0 / 22.0",
+               seen="60.0 / 61.0", minutes=90.4)
+    lines = results_doc.glance_table([{**row, "study": n} for n in ("recipe_18_4_r2", "recipe_14_8_r10",
+                                                                     "recipe_14_8_r2", "recipe_14_8_r2_zen4")])
+    order = [ln.split("]")[0].lstrip("| [") for ln in lines if ln.startswith("| [")]
+    assert order == ["recipe_14_8_r2", "recipe_14_8_r2_zen4", "recipe_14_8_r10", "recipe_18_4_r2"]
+    assert ("| [recipe_14_8_r10](#recipe-study-recipe_14_8_r10-validation-scenes) | 14_8 | `k=1` | 900,000 | 3/3 | "
+            "20.0 / 22.0 | 60.0 / 61.0 | 90 min |") in lines
