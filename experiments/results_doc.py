@@ -276,7 +276,8 @@ def final_tables(res: Path, img_dir: Path = ROOT / "docs" / "img") -> list[str]:
              "Each row's runs: `experiments/final_900k.sh RUN CORE RUNS SPLIT SEED`, one seed a process, trained on "
              "all 80 training scenes (holdout_val=false) at the default recipe, evaluated on the 40 test scenes "
              "(eval.json: 2,000 episodes per class group). SR / SPL in percent at L>=1: the mean over the seeds "
-             "finished so far, then each seed's (0 / 1 / 2).", ""]
+             "finished so far, then each seed's (0 / 1 / 2). Update minutes: of the training chunks, a chunk that a "
+             "pause of the run for a benchmark fell into (over 5x the run's median) counted at the median.", ""]
     seed_of = lambda d: d.name.split("=")[1]  # noqa: E731  (seed=N)
     for split in FINAL_SPLITS:
         rows = [(run, recs[split, run]) for run in FINAL_RUNS if (split, run) in recs]
@@ -293,7 +294,8 @@ def final_tables(res: Path, img_dir: Path = ROOT / "docs" / "img") -> list[str]:
                     vals = [e[g]["L>=1"][m] for e in evs if e.get(g)]
                     cells.append(f"{statistics.mean(vals):.1f} ({' / '.join(f'{v:.1f}' for v in vals)})"
                                  if vals else "-")
-            mins = [update_minutes(d / "timing.jsonl")[0] for d in seeds if (d / "timing.jsonl").exists()]
+            # without the pauses: the runs' cores were lent to benchmarks and CI by `kill -STOP` now and then
+            mins = [update_minutes(d / "timing.jsonl")[1] for d in seeds if (d / "timing.jsonl").exists()]
             names = ", ".join(seed_of(d) for d in seeds)
             minutes = f"{statistics.mean(mins):.0f}" if mins else "-"
             lines.append(f"| {FINAL_RUNS[run]} | {names} | " + " | ".join(cells) + f" | {minutes} |")
