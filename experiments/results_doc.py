@@ -472,16 +472,15 @@ def recipe_tables(res: Path) -> tuple[list[str], list[dict]]:
             up = sum(f >= TAKE_OFF for f in fin_s)
             per = lambda xs: "[" + ", ".join(f"{x:.1f}" for x in xs) + "]"  # noqa: E731
             mean = statistics.mean
-            lines.append(f"| {key} | {up}/{len(seeds)} | {mean(fin_u):.1f} / {mean(best_u):.1f} {per(fin_u)} | "
-                         f"{mean(fin_s):.1f} / {mean(best_s):.1f} {per(fin_s)} | "
-                         f"{statistics.mean(s for _, _, s, _ in seeds) / 60:.1f} min |")
+            unseen, seen = f"{mean(fin_u):.1f} / {mean(best_u):.1f}", f"{mean(fin_s):.1f} / {mean(best_s):.1f}"
+            minutes = mean(s for _, _, s, _ in seeds) / 60
+            lines.append(f"| {key} | {up}/{len(seeds)} | {unseen} {per(fin_u)} | {seen} {per(fin_s)} | "
+                         f"{minutes:.1f} min |")
             keys = setting_keys(listing["command"], key)
             glance.append({"study": d.name, "split": cfg["split"], "keys": f"`{keys}`" if keys else "",
                            "episodes": (f"{cfg['total_episodes']:,}" if not reached else
                                         f"{min(reached):,} (of {cfg['total_episodes']:,})"),
-                           "take_off": f"{up}/{len(seeds)}", "unseen": f"{mean(fin_u):.1f} / {mean(best_u):.1f}",
-                           "seen": f"{mean(fin_s):.1f} / {mean(best_s):.1f}",
-                           "minutes": statistics.mean(s for _, _, s, _ in seeds) / 60})
+                           "take_off": f"{up}/{len(seeds)}", "unseen": unseen, "seen": seen, "minutes": minutes})
         lines.append("")
         if len(groups) == 1:  # one setting: its SR at every evaluation, seed by seed
             [(key, seeds)] = groups.items()
