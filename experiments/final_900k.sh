@@ -12,11 +12,13 @@
 #                     "SA on, PR on" (18_4)
 #   ssnet_pr_off:     the same without the partial reward (Table 3's "SA on, PR off")
 #   ssnet_sa_pr_off:  the same without the self-attention and the partial reward (Table 3's "SA off, PR off")
+#   ssnet_paper:      SSNet at exactly the baselines' recipe (the paper's episodes: no hidden-target or vocabulary
+#                     episodes), so that Table 1 separates the model from the curriculum
 #   zs_baseline, mjolnir: the baselines at the same schedule (Table 1, Table 2), without SSNet's keys
 # Each run spells out its keys, so that it keeps its settings (and resumes) whatever the defaults.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-run=${1:?usage: experiments/final_900k.sh ssnet|ssnet_pr_off|ssnet_sa_pr_off|zs_baseline|mjolnir [core] [runs_dir] [split] [seed]}
+run=${1:?usage: experiments/final_900k.sh ssnet|ssnet_paper|ssnet_pr_off|ssnet_sa_pr_off|zs_baseline|mjolnir [core] [runs_dir] [split] [seed]}
 core=${2:-0}
 runs=${3:-runs}
 split=${4:-14_8}
@@ -25,10 +27,11 @@ schedule="lr_final_scale=0.1 lr_decay_episodes=300000 entropy_floor=0.5 stop_los
 ssnet="model=ssnet $schedule hide_target=0.25 hidden_partial_reward=false vocab_targets=0.5"
 case "$run" in
   ssnet) extra="$ssnet" ;;
+  ssnet_paper) extra="model=ssnet $schedule hide_target=0 vocab_targets=0" ;;
   ssnet_pr_off) extra="$ssnet partial_reward=false" ;;
   ssnet_sa_pr_off) extra="$ssnet partial_reward=false self_attention=false" ;;
   zs_baseline|mjolnir) extra="model=$run $schedule hide_target=0 vocab_targets=0" ;;
-  *) echo "error: unknown run $run (ssnet, ssnet_pr_off, ssnet_sa_pr_off, zs_baseline, mjolnir)" >&2
+  *) echo "error: unknown run $run (ssnet, ssnet_paper, ssnet_pr_off, ssnet_sa_pr_off, zs_baseline, mjolnir)" >&2
      exit 2 ;;
 esac
 out="$runs/final_${split}_$run/seed=$seed"

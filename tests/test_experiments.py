@@ -51,7 +51,7 @@ def test_each_recorded_study_gives_its_records_config():
     assert checked >= 40  # the committed records (r9-r48 on one or both splits)
 
 
-@pytest.mark.parametrize("run", ["ssnet", "ssnet_pr_off", "ssnet_sa_pr_off", "zs_baseline", "mjolnir"])
+@pytest.mark.parametrize("run", ["ssnet", "ssnet_paper", "ssnet_pr_off", "ssnet_sa_pr_off", "zs_baseline", "mjolnir"])
 def test_final_runs_are_the_paper_protocol(run):
     assert run in "|".join(studies("final_900k.sh")).split("|")
     argv = command("final_900k.sh", run, "0", "/tmp/unused", "18_4", "2", module="zson_jax.train")
@@ -62,13 +62,13 @@ def test_final_runs_are_the_paper_protocol(run):
     assert c.model == (run if run in ("zs_baseline", "mjolnir") else "ssnet")
     assert (c.self_attention, c.partial_reward) == {"ssnet_pr_off": (True, False),
                                                     "ssnet_sa_pr_off": (False, False)}.get(run, (True, True))
-    # SSNet's runs are the default recipe; the baselines' are it with SSNet's own episodes neutral (r11's)
+    # SSNet's runs are the default recipe; the baselines' and ssnet_paper are it with SSNet's own episodes neutral
     default = TrainConfig()
     keys = ("lr", "lr_final_scale", "lr_decay_episodes", "entropy_floor", "num_envs", "rollout_steps",
             "stop_loss_coef")
     assert all(getattr(c, k) == getattr(default, k) for k in keys)
     ssnet_own = (c.hide_target, c.hidden_partial_reward, c.vocab_targets)
-    assert ssnet_own == ((0.0, True, 0.0) if c.model != "ssnet" else
+    assert ssnet_own == ((0.0, True, 0.0) if c.model != "ssnet" or run == "ssnet_paper" else
                          (default.hide_target, default.hidden_partial_reward, default.vocab_targets))
 
 
@@ -111,18 +111,26 @@ def test_final_campaign_runs_every_table_row_once_and_skips_finished_ones(tmp_pa
     done = tmp_path / "final_14_8_ssnet" / "seed=0"
     done.mkdir(parents=True)
     (done / "eval.json").write_text("{}")
-    out = subprocess.run(["bash", str(ROOT / "experiments" / "final_campaign.sh"), str(tmp_path), "0"],
+    committed = tmp_path / "records" / "final_18_4_ssnet_pr_off" / "seed=1"  # a committed record counts as done
+    committed.mkdir(parents=True)
+    (committed / "eval.json").write_text("{}")
+    out = subprocess.run(["bash", str(ROOT / "experiments" / "final_campaign.sh"), str(tmp_path), "0",
+                          str(tmp_path / "records")],
                          env={**os.environ, "PY": "echo"}, capture_output=True, text=True, check=True).stdout
     jobs = [tuple(ln.split(": ")[1].replace(" seed ", " ").split()) for ln in out.splitlines() if ": " in ln
             and "nothing left" not in ln]
     expected = {(r, s, str(k)) for k in range(3) for r, s in
                 [("ssnet", "14_8"), ("ssnet", "18_4"), ("ssnet_pr_off", "18_4"), ("ssnet_sa_pr_off", "18_4")]
                 + [(m, s) for m in ("zs_baseline", "mjolnir") for s in ("14_8", "18_4")]
-                + [(m, "normal") for m in ("ssnet", "zs_baseline", "mjolnir")]} - {("ssnet", "14_8", "0")}
+                + [("ssnet_paper", s) for s in ("14_8", "18_4", "normal")]
+                + [(m, "normal") for m in ("ssnet", "zs_baseline", "mjolnir")]} - {("ssnet", "14_8", "0"),
+                                                                                ("ssnet_pr_off", "18_4", "1")}
     assert len(jobs) == len(set(jobs)) and set(jobs) == expected
     assert jobs[:2] == [("ssnet", "18_4", "0"), ("ssnet", "14_8", "1")]  # SSNet's seeds first, both splits
-    assert {r for r, *_ in jobs[:14]} == {"ssnet", "ssnet_pr_off", "ssnet_sa_pr_off"}  # then the ablations, normal
-    assert jobs[14] == ("zs_baseline", "14_8", "0")  # the baselines last, a seed of each split in turn
+    # then the ablations, SSNet at the baselines' recipe, normal
+    assert {r for r, *_ in jobs[:22]} == {"ssnet", "ssnet_paper", "ssnet_pr_off", "ssnet_sa_pr_off"}
+    assert jobs[10] == ("ssnet_paper", "14_8", "0")
+    assert jobs[22] == ("zs_baseline", "14_8", "0")  # the baselines last, a seed of each split in turn
     log = (tmp_path / "final_18_4_ssnet_seed0.log").read_text().split()
     assert log[:2] == ["-m", "zson_jax.train"] and f"out_dir={tmp_path}/final_18_4_ssnet/seed=0" in log
 
