@@ -1,6 +1,6 @@
 """Where the time of a training update (or of the environment loop) goes: `python experiments/profile_step.py
 [train|env] [model=ssnet] [num_envs=256] [rollout_steps=20] [matmul_dtype=bfloat16] [attention=kernel]
-[weight_grad=hoisted] [members=1] [repeat=3] [top=25]` traces one compiled call with jax.profiler and
+[weight_grad=hoisted] [members=1] [lstm_product=xla] [repeat=3] [top=25]` traces one compiled call with jax.profiler and
 prints the XLA operations that took longest, summed over the call, with the model or env code they come
 from (the op_name of the optimized HLO). Figures quoted in docs/performance.md."""
 
@@ -29,12 +29,13 @@ from zson_jax.vocab import parse_split
 
 
 def compiled_call(what: str, num_envs: int, matmul_dtype: str, rollout_steps: int = 20, attention: str = "kernel",
-                  weight_grad: str = "hoisted", members: int = 1, model: str = "ssnet"):
+                  weight_grad: str = "hoisted", members: int = 1, model: str = "ssnet",
+                  lstm_product: str = "xla"):
     if what == "train" and model != "ssnet":  # a baseline's tables (view grids, graph) as the bench builds them
         if members > 1:
             raise SystemExit("error: members= is for SSNet's sweep program only")
         tc = TrainConfig(model=model, num_envs=num_envs, rollout_steps=rollout_steps, updates_per_call=5,
-                         matmul_dtype=matmul_dtype, weight_grad=weight_grad)
+                         matmul_dtype=matmul_dtype, weight_grad=weight_grad, lstm_product=lstm_product)
         neutral_where_unused(tc, set())
         ex = Experiment(tc)
         args = (jax.jit(ex.init)(jax.random.PRNGKey(0), ex.hp, ex.env_params), ex.hp, ex.env_params)
@@ -68,7 +69,7 @@ def main(argv):
     n, dtype, top = int(kv.get("num_envs", 256)), kv.get("matmul_dtype", "bfloat16"), int(kv.get("top", 25))
     compiled, args, steps = compiled_call(what, n, dtype, int(kv.get("rollout_steps", 20)), kv.get("attention", "kernel"),
                                           kv.get("weight_grad", "hoisted"), int(kv.get("members", 1)),
-                                          kv.get("model", "ssnet"))
+                                          kv.get("model", "ssnet"), kv.get("lstm_product", "xla"))
     jax.block_until_ready(compiled(*args))  # warm-up
     times = []
     for _ in range(int(kv.get("repeat", 3))):  # unprofiled, for the call's own time

@@ -50,6 +50,7 @@ class BenchConfig:
     attention: str = TrainConfig.attention
     attention_kernel_from: int = TrainConfig.attention_kernel_from
     weight_grad: str = TrainConfig.weight_grad
+    lstm_product: str = TrainConfig.lstm_product
     eval_episodes_per_room: int = 250  # the test list whose evaluation is timed (2,000 episodes for 14_8)
 
 
@@ -85,7 +86,7 @@ def main(argv) -> int:
     tc = TrainConfig(split=cfg.split, model=cfg.model, num_envs=cfg.num_envs, rollout_steps=cfg.rollout_steps,
                      updates_per_call=cfg.updates_per_call, matmul_dtype=cfg.matmul_dtype, observe=cfg.observe,
                      attention=cfg.attention, attention_kernel_from=cfg.attention_kernel_from,
-                     weight_grad=cfg.weight_grad)
+                     weight_grad=cfg.weight_grad, lstm_product=cfg.lstm_product)
     neutral_where_unused(tc, set())  # another model takes SSNet's shares at 0, as train gives it
     if not models.get(tc.model).trainable:
         raise UserError(f"model={cfg.model} has no training step to measure")
@@ -118,7 +119,7 @@ def main(argv) -> int:
     out = {"device": jax.devices()[0].device_kind, "cpu": cpu_info()["model"], "model": cfg.model, "num_envs": N, "rollout_steps": cfg.rollout_steps,
            "matmul_dtype": cfg.matmul_dtype, "observe": ("kernel" if E.use_kernel(ecfg) else "xla") if ecfg.observation is E.rows_observation else "-",
            "attention": ex.static.attention if ex.spec.name == "ssnet" and tc.self_attention else "-",
-           "weight_grad": cfg.weight_grad,
+           "weight_grad": cfg.weight_grad, "lstm_product": ex.static.lstm_product,
            "env_sps": round(N * cfg.env_steps_per_call / env_dt), "train_sps": round(train_sps),
            "compile_s": round(env_compile + train_compile, 2), "env_compile_s": round(env_compile, 2),
            "train_compile_s": round(train_compile, 2),

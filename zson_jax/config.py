@@ -22,6 +22,7 @@ class TrainConfig:
     attention: str = "auto"  # SSNet's self-attention: kernel (CPU), xla, auto (kernel on 1 CPU device); float32 rounding apart
     attention_kernel_from: int = 16  # environments from which attention=auto takes the kernel (runs before it: 64)
     weight_grad: str = "hoisted"  # the LSTM kernel's gradient: one product per update, or per_step (runs before it); float32 rounding apart
+    lstm_product: str = "auto"  # the LSTM's bfloat16 forward product: kernel (CPU, the kernel packed once per update), xla, auto (kernel on 1 CPU device with AVX512-BF16 and no AMX); float32 rounding apart
     partial_reward: bool = True  # the semantic reward for seeing objects similar to the target (false: ablation)
     partial_reward_scale: float = 1.0  # the paper's 1.0; the released code used 0.1
     hide_target: float = 0.25  # share of training episodes whose target's own row is hidden (SSNet; beyond the paper)
@@ -93,7 +94,7 @@ LEGACY_DEFAULTS = {"matmul_dtype": "float32", "eval_scenes": "test", "bank": "",
                    "holdout_val": False, "failed_done_reward": 0.0, "train_max_steps": 30,
                    "detect_distance": 1.5, "vocab_targets": 0.0, "hidden_max_steps": 0,
                    "stop_loss_coef": 0.0, "stop_out_of_view_weight": 1.0, "stop_loss_decay_episodes": 0,
-                   "adam_eps": 1e-3}
+                   "adam_eps": 1e-3, "lstm_product": "xla"}
 
 
 def from_saved(saved: dict) -> dict:
@@ -325,6 +326,19 @@ def validate(cfg):
                             + closest(cfg.observe, OBSERVE_IMPLS))
         if cfg.observe == "kernel":
             use_kernel(EnvConfig(num_rows=1, observe="kernel"))  # builds it now: an error before any output
+    if hasattr(cfg, "lstm_product"):
+        impls = ("auto", "kernel", "xla")
+        if cfg.lstm_product not in impls:
+            raise UserError(f"lstm_product={cfg.lstm_product!r}: must be one of {', '.join(impls)}"
+                            + closest(cfg.lstm_product, impls))
+        if cfg.lstm_product == "kernel":
+            if getattr(cfg, "matmul_dtype", "bfloat16") != "bfloat16":
+                raise UserError(f"lstm_product=kernel is the bfloat16 product; matmul_dtype={cfg.matmul_dtype}")
+            from zson_jax import kernels
+
+            reason = kernels.product_unavailable_reason()  # builds it now: an error before any output
+            if reason:
+                raise UserError(f"lstm_product=kernel: the product kernel is unavailable ({reason})")
     if hasattr(cfg, "attention"):
         impls = ("auto", "kernel", "xla")
         if cfg.attention not in impls:

@@ -1,8 +1,9 @@
 """Hand-written CPU kernels, built on first use and called through XLA's FFI.
 
-Two: the SSNet observation (csrc/observe.cc; env.observe explains the layout and keeps the XLA path, which
-GPUs and sharded runs use) and SSNet's self-attention, forward and backward (csrc/attend.cc; models.layers
-holds the XLA formulation and picks between them). Each source is compiled once per machine with the system's C++
+Three: the SSNet observation (csrc/observe.cc; env.observe explains the layout and keeps the XLA path, which
+GPUs and sharded runs use), SSNet's self-attention, forward and backward (csrc/attend.cc; models.layers
+holds the XLA formulation and picks between them), and the LSTM's bfloat16 input product for a few rows over
+a kernel packed once per update (csrc/product.cc; models.layers.packed_matmul). Each source is compiled once per machine with the system's C++
 compiler (`$CXX`, else `c++`) against the FFI headers that jaxlib ships, into the scene bank's cache
 (`scenes.cache_dir()`: `$ZSON_CACHE`, else ~/.cache/zson_jax), named by a hash of the source, jaxlib's
 version and the flags, so that an edit or an upgrade rebuilds it; both at the first use of either, side by
@@ -33,6 +34,8 @@ from zson_jax.timing import cpu_flags
 OBSERVE_TARGET = "zson_observe"
 ATTEND_FORWARD, ATTEND_BACKWARD = "zson_attend_forward", "zson_attend_backward"
 ATTEND_BACKWARD_WEIGHTS = "zson_attend_backward_weights"
+PACK_BF16, PACKED_PRODUCT = "zson_pack_bf16", "zson_packed_product"
+PANEL = 32  # output columns per packed panel (csrc/product.cc)
 FLAGS = ["-O3", "-std=c++17", "-shared", "-fPIC", "-w"]  # no -march: the cache may be shared between hosts
 # the attention's reductions vectorized (omp simd, no OpenMP runtime), its products fused, for this host's vector
 # units (its library is keyed by the CPU's feature flags too, so another host builds its own)
@@ -97,7 +100,7 @@ def _build_many(sources: list[tuple[Path, tuple[str, ...]]]) -> list[Path | Runt
 def _libraries() -> dict[str, Path | RuntimeError]:
     """Both kernels' libraries, built together at the first use of either: a run that takes one takes the other
     a moment later, and two compilers side by side take the time of the longer (the attention's)."""
-    names = {"observe": (), "attend": tuple(ATTEND_FLAGS)}
+    names = {"observe": (), "attend": tuple(ATTEND_FLAGS), "product": tuple(ATTEND_FLAGS)}
     with contextlib.ExitStack() as stack:
         srcs = [Path(stack.enter_context(resources.as_file(resources.files("zson_jax") / "csrc" / f"{n}.cc")))
                 for n in names]
@@ -152,6 +155,40 @@ def attend_unavailable_reason() -> str | None:
     except (OSError, RuntimeError, AttributeError) as e:
         return str(e)
     return None
+
+
+@lru_cache(maxsize=None)
+def product_unavailable_reason() -> str | None:
+    """None once the packed product's kernels are built and registered (the first call builds them), else why not."""
+    try:
+        lib = ctypes.CDLL(str(_library("product")))
+        jax.ffi.register_ffi_target(PACK_BF16, jax.ffi.pycapsule(lib.ZsonPackBf16), platform="cpu")
+        jax.ffi.register_ffi_target(PACKED_PRODUCT, jax.ffi.pycapsule(lib.ZsonPackedProduct), platform="cpu")
+    except (OSError, RuntimeError, AttributeError) as e:
+        return str(e)
+    return None
+
+
+def pack_bf16(w):
+    """A float32 kernel (..., K, N), N a multiple of 32, as the packed product reads it, bfloat16 bits
+    (..., N / 32, ceil(K / 2), 32, 2), and w in bfloat16 (..., K, N), both rounded to nearest even as XLA's
+    convert rounds: one pass over w for both."""
+    _ready(product_unavailable_reason, "packed product")
+    k, n = w.shape[-2:]
+    if n % PANEL:
+        raise ValueError(f"packed product: {n} columns, not a multiple of {PANEL}")
+    out = (jax.ShapeDtypeStruct(w.shape[:-2] + (n // PANEL, (k + 1) // 2, PANEL, 2), jnp.uint16),
+           jax.ShapeDtypeStruct(w.shape, jnp.bfloat16))
+    return jax.ffi.ffi_call(PACK_BF16, out, vmap_method="broadcast_all")(w.astype(jnp.float32))
+
+
+def packed_product(x, packed):
+    """x (..., M, K) float32 times the kernel that `pack_bf16` packed: x rounded to bfloat16, float32 sums, (..., M, N).
+    The leading axes of `packed` are those of x's first (a vmapped sweep's members)."""
+    _ready(product_unavailable_reason, "packed product")
+    n = packed.shape[-4] * PANEL
+    out = jax.ShapeDtypeStruct(x.shape[:-1] + (n,), jnp.float32)
+    return jax.ffi.ffi_call(PACKED_PRODUCT, out, vmap_method="broadcast_all")(x.astype(jnp.float32), packed)
 
 
 def _ready(reason_of, what: str) -> None:

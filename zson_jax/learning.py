@@ -47,6 +47,7 @@ class StaticConfig:
     # backward scan (faster), or "per_step", autodiff's T products accumulated inside it (runs recorded before
     # the option); the two agree to float32 rounding (another order of the same sum)
     weight_grad: str = "hoisted"
+    lstm_product: str = "xla"  # the LSTM's bfloat16 forward product: XLA's, or the packed CPU kernel (layers.packed_matmul)
     # the supervised stop loss (HParams.stop_loss_coef) in the program: without it the program is the one of the
     # runs recorded before the loss, to the bit (a term of weight 0 still moves XLA's fusions and their roundings)
     stop_loss: bool = False
@@ -58,7 +59,8 @@ class StaticConfig:
     @property
     def model_options(self) -> models.ModelOptions:
         return models.ModelOptions(num_rows=self.env.num_rows, self_attention=self.self_attention,
-                                   matmul_dtype=self.matmul_dtype, attention=self.attention)
+                                   matmul_dtype=self.matmul_dtype, attention=self.attention,
+                                   lstm_product=self.lstm_product)
 
 
 @struct.dataclass

@@ -34,7 +34,39 @@ def static_config(cfg: TrainConfig, env_cfg: E.EnvConfig) -> Lr.StaticConfig:
                            updates_per_call=cfg.updates_per_call,
                            matmul_dtype=preferred_matmul_dtype() if cfg.matmul_dtype == "auto" else cfg.matmul_dtype,
                            attention=attention_impl(cfg), weight_grad=cfg.weight_grad,
-                           stop_loss=stop_loss_on(cfg))
+                           lstm_product=lstm_product_impl(cfg), stop_loss=stop_loss_on(cfg))
+
+
+def lstm_product_impl(cfg: TrainConfig) -> str:
+    """The LSTM's forward product. auto: the packed kernel for a bfloat16 product on one CPU device with AVX512-BF16
+    dot products and no AMX tiles, where it builds; else XLA (AMX CPUs, whose tiles XLA uses; CPUs without bfloat16
+    units, where the kernel's portable loop is slow; GPUs; sharded runs, where GSPMD cannot split a custom call).
+    On the CPUs it takes, its bits equal XLA's where XLA sums the product in one pass (SSNet's and MJOLNIR-o's
+    LSTMs; docs/performance.md)."""
+    import jax
+
+    from zson_jax.timing import cpu_flags
+
+    if cfg.lstm_product == "kernel":
+        if sharded(cfg):
+            raise UserError("lstm_product=kernel runs on one device: use lstm_product=xla with devices or several "
+                            "processes")
+        if jax.default_backend() != "cpu":
+            raise UserError(f"lstm_product=kernel runs on the CPU; this backend is {jax.default_backend()}")
+    if cfg.lstm_product != "auto":
+        return cfg.lstm_product
+    dtype = preferred_matmul_dtype() if cfg.matmul_dtype == "auto" else cfg.matmul_dtype
+    flags = set(cpu_flags().split())
+    if dtype != "bfloat16" or sharded(cfg) or jax.default_backend() != "cpu" or "avx512_bf16" not in flags or \
+            "amx_bf16" in flags:
+        return "xla"
+    from zson_jax import kernels
+
+    reason = kernels.product_unavailable_reason()
+    if reason:
+        kernels.warn_unavailable(reason, what="LSTM product kernel")
+        return "xla"
+    return "kernel"
 
 
 def attention_impl(cfg: TrainConfig) -> str:

@@ -21,6 +21,7 @@ class ModelOptions:
     self_attention: bool = True  # SSNet's ablation switch; the other models take only True
     matmul_dtype: str = "float32"  # precision of the large products (models.layers.bf16_matmul)
     attention: str = "xla"  # SSNet's self-attention: "xla" or "kernel" (models.layers.attend_kernel)
+    lstm_product: str = "xla"  # the LSTM's bfloat16 product: "xla" or "kernel" (models.layers.packed_matmul)
 
 
 class Policy(nn.Module):

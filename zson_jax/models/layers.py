@@ -43,6 +43,43 @@ def _bf16_matmul_bwd(res, g):
 
 bf16_matmul.defvjp(_bf16_matmul_fwd, _bf16_matmul_bwd)
 
+LSTM_PRODUCTS = ("xla", "kernel")  # the LSTM's bfloat16 product: XLA's, or the CPU kernel over a packed kernel
+
+
+@jax.custom_vjp
+def packed_matmul(x, w, packed):
+    """bf16_matmul(x, w) with the forward through the CPU kernel (csrc/product.cc) over `packed`, w as
+    kernels.pack_bf16 packs it once per update (the model's prepare): a few rows' product then streams the
+    bfloat16 panels once, where XLA:CPU re-lays w out at every call. The backward is bf16_matmul's, over the
+    bfloat16 copy of w that the pack made. Equal to bf16_matmul to float32 rounding (the sums run in pairs of k)."""
+    from zson_jax import kernels
+
+    return kernels.packed_product(x, packed[0])
+
+
+def _packed_matmul_fwd(x, w, packed):
+    from zson_jax import kernels
+
+    xb = x.astype(jnp.bfloat16)
+    return kernels.packed_product(x, packed[0]), (jax.lax.optimization_barrier(xb.T), packed[1])  # bf16_matmul's
+
+
+def _packed_matmul_bwd(res, g):
+    return (*_bf16_matmul_bwd(res, g), None)
+
+
+packed_matmul.defvjp(_packed_matmul_fwd, _packed_matmul_bwd)
+
+
+def packed_lstm(module: nn.Module, lstm_product: str, name: str = "lstm"):
+    """What a model's prepare gives its LSTMCell `name` for the packed product: {"lstm": packed kernel}, or {}
+    where the product is XLA's (and while the parameters are being created)."""
+    if lstm_product != "kernel" or module.is_initializing():
+        return {}
+    from zson_jax import kernels
+
+    return {name: kernels.pack_bf16(jax.lax.stop_gradient(module.variables["params"][name]["kernel"]))}
+
 
 def as_bits(x):
     """A bfloat16 array as its uint16 bits: XLA:CPU moves (stacks, slices, transposes) bfloat16 arrays through
@@ -216,7 +253,8 @@ class LSTMCell(nn.Module):
     matmul_dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, carry, x):
+    def __call__(self, carry, x, packed=None):
+        """packed: the kernel as packed_lstm packs it (bfloat16 only), for packed_matmul's forward."""
         c, h = carry
         kernel = self.param("kernel", torch_uniform(self.hidden), (x.shape[-1] + self.hidden, 4 * self.hidden))
         bias = self.param("bias", nn.initializers.zeros, (4 * self.hidden,))  # SAVN zero-fills LSTM biases
@@ -228,7 +266,10 @@ class LSTMCell(nn.Module):
         self.sow("intermediates", "xh", as_bits(xh.astype(jnp.bfloat16)) if self.matmul_dtype == "bfloat16" else xh)
         if self.has_variable("perturbations", "z"):
             kernel = jax.lax.stop_gradient(kernel)
-        z = (bf16_matmul(xh, kernel) if self.matmul_dtype == "bfloat16" else xh @ kernel) + bias
+        if packed is not None and self.matmul_dtype == "bfloat16":
+            z = packed_matmul(xh, kernel, packed) + bias
+        else:
+            z = (bf16_matmul(xh, kernel) if self.matmul_dtype == "bfloat16" else xh @ kernel) + bias
         if self.has_variable("perturbations", "z"):
             tap = self.get_variable("perturbations", "z")
             z = bf16_tap(z, tap) if self.matmul_dtype == "bfloat16" else z + tap

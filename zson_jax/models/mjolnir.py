@@ -26,7 +26,8 @@ import numpy as np
 from zson_jax.actions import NUM_ACTIONS
 from zson_jax.embeddings import class_matrix
 from zson_jax.models.base import ModelOptions, Policy
-from zson_jax.models.layers import HIDDEN, LSTMCell, lstm_flops, matmul, norm_col_init, torch_uniform, xavier_uniform
+from zson_jax.models.layers import (HIDDEN, LSTMCell, lstm_flops, matmul, norm_col_init, packed_lstm, torch_uniform,
+                                    xavier_uniform)
 from zson_jax.vocab import ROOM_OF_TARGET, TARGETS, VOCAB, VOCAB_INDEX
 
 GLOVE_DIM = 300
@@ -142,6 +143,7 @@ class MJOLNIR(Policy):
     num_rows: int
     hidden: int = HIDDEN
     matmul_dtype: str = "float32"
+    lstm_product: str = "xla"  # layers.LSTM_PRODUCTS
 
     def setup(self):
         n = self.num_rows
@@ -157,7 +159,7 @@ class MJOLNIR(Policy):
         self.critic = nn.Dense(1, kernel_init=norm_col_init(1.0), bias_init=nn.initializers.zeros)
 
     def prepare(self, ctx):
-        return self.graph(ctx)
+        return {**self.graph(ctx), **packed_lstm(self, self.lstm_product)}
 
     def gcn(self, obs, prepared):
         """The GCN embedding (B, 512) of observations (B, n, 5). Node-major (n, B, features) inside, so that
@@ -170,9 +172,10 @@ class MJOLNIR(Policy):
         u = obs[..., 0] @ prepared["w0_onehot"]  # (B, d): the one-hot part, the same for every node
         x = first_layer(prepared["a1"], u, prepared["c"])  # (n, B, d)
         x = nn.relu(matmul(prop(x), self.W1, dt))
-        x = nn.relu(matmul(prop(x), self.W2, dt))
+        # (A X) W = A (X W): the narrow layers take the product with W first, n + 300 times fewer A X products
+        x = nn.relu(prop(matmul(x, self.W2, dt)))
         x = jnp.concatenate([x, rows], -1)  # (n, B, 10)
-        x = nn.relu(prop(x) @ self.W3)[..., 0]  # (n, B)
+        x = nn.relu(prop(x @ self.W3))[..., 0]  # (n, B)
         return self.final_mapping(x.T)
 
     def __call__(self, carry, obs, prev_probs, ctx=None, prepared=None, train=False):
@@ -181,12 +184,12 @@ class MJOLNIR(Policy):
         B = obs.shape[0]
         a = nn.relu(self.embed_action(prev_probs))
         x = jnp.concatenate([obs.reshape(B, -1), a, self.gcn(obs, prepared)], -1)
-        carry, h = self.lstm(carry, x)
+        carry, h = self.lstm(carry, x, prepared.get("lstm"))
         return carry, self.actor(h), self.critic(h)[:, 0]
 
 
 def build(opts: ModelOptions) -> MJOLNIR:
-    return MJOLNIR(num_rows=opts.num_rows, matmul_dtype=opts.matmul_dtype)
+    return MJOLNIR(num_rows=opts.num_rows, matmul_dtype=opts.matmul_dtype, lstm_product=opts.lstm_product)
 
 
 def forward_flops(opts: ModelOptions) -> int:
@@ -195,6 +198,6 @@ def forward_flops(opts: ModelOptions) -> int:
     d = n + GLOVE_DIM
     layer1 = n * d  # onehot @ W0[:n]
     layer2 = n * n * d + n * d * d
-    layer3 = n * n * d + n * d * 5
-    layer4 = n * n * 10 + n * 10
+    layer3 = n * d * 5 + n * n * 5
+    layer4 = n * 10 + n * n
     return 2 * (layer1 + layer2 + layer3 + layer4 + n * EMBED + 6 * 10) + lstm_flops(5 * n + 10 + EMBED)

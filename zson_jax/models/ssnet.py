@@ -7,7 +7,8 @@ import jax.numpy as jnp
 
 from zson_jax.actions import NUM_ACTIONS
 from zson_jax.models.base import ModelOptions, Policy
-from zson_jax.models.layers import HIDDEN, DenseKernel, LSTMCell, actor_critic, attend, attend_kernel, lstm_flops
+from zson_jax.models.layers import (HIDDEN, DenseKernel, LSTMCell, actor_critic, attend, attend_kernel, lstm_flops,
+                                    packed_lstm)
 
 
 class SSNet(Policy):
@@ -15,6 +16,10 @@ class SSNet(Policy):
     hidden: int = HIDDEN
     matmul_dtype: str = "float32"  # of the LSTM's product, 95% of the FLOPs (see bf16_matmul)
     attention: str = "xla"  # layers.ATTENTION_IMPLS: the XLA formulation or the CPU kernel
+    lstm_product: str = "xla"  # layers.LSTM_PRODUCTS
+
+    def prepare(self, ctx):
+        return packed_lstm(self, self.lstm_product)
 
     @nn.compact
     def __call__(self, carry, obs, prev_probs, ctx=None, prepared=None, train=False):
@@ -33,13 +38,14 @@ class SSNet(Policy):
         else:
             x = obs
         x = jnp.concatenate([x.reshape(x.shape[0], -1), prev_probs], -1)
-        carry, h = LSTMCell(self.hidden, self.matmul_dtype, name="lstm")(carry, x)
+        carry, h = LSTMCell(self.hidden, self.matmul_dtype, name="lstm")(carry, x, (prepared or {}).get("lstm"))
         logits, value = actor_critic(h)
         return carry, logits, value
 
 
 def build(opts: ModelOptions) -> SSNet:
-    return SSNet(self_attention=opts.self_attention, matmul_dtype=opts.matmul_dtype, attention=opts.attention)
+    return SSNet(self_attention=opts.self_attention, matmul_dtype=opts.matmul_dtype, attention=opts.attention,
+                 lstm_product=opts.lstm_product)
 
 
 def forward_flops(opts: ModelOptions) -> int:

@@ -18,7 +18,7 @@ import numpy as np
 
 from zson_jax.embeddings import class_matrix
 from zson_jax.models.base import ModelOptions, Policy
-from zson_jax.models.layers import HIDDEN, LSTMCell, actor_critic, lstm_flops, matmul, xavier_uniform
+from zson_jax.models.layers import HIDDEN, LSTMCell, actor_critic, lstm_flops, matmul, packed_lstm, xavier_uniform
 from zson_jax.viewgrid import NUM_TOKENS, check_pose_order, load_grids
 from zson_jax.vocab import TARGETS
 
@@ -48,6 +48,10 @@ def grid_observation(cfg, params, pose, target):
 class ZSBaseline(Policy):
     hidden: int = HIDDEN
     matmul_dtype: str = "float32"
+    lstm_product: str = "xla"  # layers.LSTM_PRODUCTS
+
+    def prepare(self, ctx):
+        return packed_lstm(self, self.lstm_product)
 
     @nn.compact
     def __call__(self, carry, obs, prev_probs, ctx=None, prepared=None, train=False):
@@ -70,13 +74,14 @@ class ZSBaseline(Policy):
         pb = self.param("pointwise_bias", nn.initializers.zeros, (WIDTH,))
         x = drop(nn.relu(matmul(x, pw, self.matmul_dtype) + pb))
         # PyTorch flattens (64, 7, 7) channel-major; the order of a flattened input is immaterial to an LSTM.
-        carry, h = LSTMCell(self.hidden, self.matmul_dtype, name="lstm")(carry, x.reshape(B, CELLS * WIDTH))
+        carry, h = LSTMCell(self.hidden, self.matmul_dtype, name="lstm")(carry, x.reshape(B, CELLS * WIDTH),
+                                                                         (prepared or {}).get("lstm"))
         logits, value = actor_critic(h)
         return carry, logits, value
 
 
 def build(opts: ModelOptions) -> ZSBaseline:
-    return ZSBaseline(matmul_dtype=opts.matmul_dtype)
+    return ZSBaseline(matmul_dtype=opts.matmul_dtype, lstm_product=opts.lstm_product)
 
 
 def forward_flops(opts: ModelOptions) -> int:
