@@ -117,4 +117,4 @@ case "$study" in
 esac
 export XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 exec taskset -c "$core" "${PY:-.venv/bin/python}" -m zson_jax.sweep out_dir="$runs/recipe_${split}_$study" \
-  split="$split" preset=paper seed=$seeds $extra eval_scenes=val+test resume=true
+  split="$split" preset=recipe seed=$seeds $extra eval_scenes=val+test resume=true

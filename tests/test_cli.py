@@ -56,6 +56,25 @@ def assert_user_error(r, msg):
     assert msg in lines[0], lines[0]
 
 
+def test_a_resume_keeps_what_its_preset_set_when_the_run_started(tmp_path):
+    """preset=paper became the paper's own episodes (no hidden or vocabulary targets); a run started under the old
+    definition (config.json: preset paper with the recipe's shares) resumes with its own values, while a new run and
+    a key given on the command line take today's."""
+    import dataclasses
+
+    from zson_jax.config import TrainConfig, parse_overrides
+
+    out = tmp_path / "old_paper"
+    out.mkdir()
+    old = dataclasses.asdict(TrainConfig(preset="paper", total_episodes=900_000, eval_every=100_000))
+    (out / "config.json").write_text(json.dumps({**old, "out_dir": str(out)}))
+    shares = lambda c: (c.hide_target, c.hidden_partial_reward, c.vocab_targets)  # noqa: E731
+    assert shares(parse_overrides(TrainConfig, ["preset=paper", f"out_dir={out}", "resume=true"])) == (0.25, False, 0.5)
+    assert shares(parse_overrides(TrainConfig, ["preset=paper", f"out_dir={tmp_path / 'new'}"])) == (0.0, True, 0.0)
+    given = parse_overrides(TrainConfig, ["preset=paper", f"out_dir={out}", "resume=true", "vocab_targets=0"])
+    assert shares(given) == (0.25, False, 0.0)
+
+
 @pytest.mark.parametrize("args,msg", [
     (["num_env=4"], "unknown key 'num_env' (did you mean: num_envs"),
     (["num_envs=abc"], "num_envs='abc': expected a value of type int"),
@@ -88,6 +107,9 @@ def assert_user_error(r, msg):
     (["matmul_dtype=float16"], "matmul_dtype='float16': must be one of auto, float32, bfloat16"),
     (["observe=fast"], "observe='fast': must be one of auto, kernel, xla"),
     (["weight_grad=once"], "weight_grad='once': must be one of hoisted, per_step"),
+    (["split=Toaster,Laptop,Toaster"], "split 'Toaster,Laptop,Toaster' names Toaster twice: list each unseen class once"),
+    (["lstm_product=kernl"], "lstm_product='kernl': must be one of auto, kernel, xla (did you mean: kernel"),
+    (["lstm_product=kernel", "matmul_dtype=float32"], "lstm_product=kernel is the bfloat16 product; matmul_dtype=float32"),
     (["hide_target=1.5"], "hide_target=1.5: a share of the training episodes, from 0 to 1"),
     (["hide_target=0.5", "model=mjolnir"], "hide_target is SSNet's (its rows input and partial reward); model=mjolnir"),
     (["hide_target=0", "hidden_partial_reward=false"],
@@ -129,7 +151,8 @@ def test_ssnet_recipe_keys_are_neutral_where_they_cannot_act():
     assert parse_overrides(TrainConfig, ["hidden_max_steps=100"]).hidden_max_steps == 100
     with pytest.raises(UserError, match="hidden_max_steps=100 acts only in the episodes that hide_target hides"):
         parse_overrides(TrainConfig, ["hidden_max_steps=100", "model=mjolnir"])  # given, so kept and refused
-    assert recipe(parse_overrides(TrainConfig, ["preset=paper"])) == recipe(TrainConfig())
+    assert recipe(parse_overrides(TrainConfig, ["preset=recipe"])) == recipe(TrainConfig())
+    assert recipe(parse_overrides(TrainConfig, ["preset=paper"])) == (0.0, True, 0.0, 0.0)  # the paper's episodes
     assert recipe(parse_overrides(TrainConfig, ["preset=quick"])) == (0.0, True, 0.0, 0.0)  # r11's recipe
     for model in ("zs_baseline", "mjolnir"):
         assert recipe(parse_overrides(TrainConfig, [f"model={model}"])) == (0.0, True, 0.0, 0.0)
@@ -394,6 +417,14 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     half = ck / "9998.orbax-checkpoint-tmp-1"
     half.mkdir()
     (half / "_CHECKPOINT_METADATA").write_text("{trunc")
+    # a resume that would shorten the run below what it has trained is refused, config.json untouched
+    conf = (killed / "config.json").read_bytes()
+    r = call("zson_jax.train", *args[:-1], "total_episodes=10", f"out_dir={killed}", "resume=true")
+    assert_user_error(r, "total_episodes=10 is below the")
+    assert (killed / "config.json").read_bytes() == conf
+    # and a torn last line of metrics.jsonl (a kill or a full disk mid-write) does not stop the resume
+    with open(killed / "metrics.jsonl", "a") as f:
+        f.write('{"update": 99999, "episo')
     r = call("zson_jax.train", *args, f"out_dir={killed}", "resume=true")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "resumed from checkpoint" in r.stderr
@@ -586,3 +617,44 @@ def test_checkpoint_from_before_an_added_field_restores(tmp_path):
     (tmp_path / "checkpoints" / "3" / "default" / "_METADATA").write_text("damaged")
     with pytest.raises(UserError, match="checkpoint 3 cannot be restored into this config .its metadata is unre"):
         ck.restore(template, {"updates": 0, "episodes": 0, "env_steps": 0}, step=3)
+
+
+def test_a_full_disk_then_a_damaged_checkpoint_end_in_one_line_and_the_run_resumes_to_the_reference(tmp_path,
+                                                                                                   monkeypatch):
+    """The faults of a long campaign: a checkpoint write that runs out of space (orbax's writer as TensorStore fails
+    it, its partial directory left behind) stops the run with one line naming it and what to do, the partial
+    directory removed; `evaluate` of a checkpoint whose array file was then truncated is one line and no orbax noise
+    at exit (its own process); a resume falls back to the newest intact checkpoint, says so on one line, and ends
+    with the stored reference's files, as if nothing had happened."""
+    import orbax.checkpoint as ocp
+
+    d = tmp_path / "run"
+    args = [*(a for a in XLA_TINY if not a.startswith("checkpoint_every=")), "checkpoint_every=4",
+            "total_episodes=60", f"out_dir={d}"]
+    real, saves = ocp.CheckpointManager.save, []
+
+    def full_disk(self, step, *a, **k):
+        saves.append(step)
+        if len(saves) == 4:
+            (d / "checkpoints" / f"{step}.orbax-checkpoint-tmp-0").mkdir()
+            raise ValueError(f'RESOURCE_EXHAUSTED: Error writing "runner.params" in OCDBT database: Failed to write '
+                             f'10874880 bytes to file 11: No space left on device [os_error_code=\'28\']')
+        return real(self, step, *a, **k)
+
+    monkeypatch.setattr(ocp.CheckpointManager, "save", full_disk)
+    r = call("zson_jax.train", *args)
+    assert_user_error(r, f"writing checkpoint {saves[-1]} in {d / 'checkpoints'} failed: no space left on its device;"
+                         f" free some space, then rerun with resume=true (it continues from checkpoint {saves[-2]})")
+    monkeypatch.setattr(ocp.CheckpointManager, "save", real)
+    ck = d / "checkpoints"
+    assert sorted(p.name for p in ck.iterdir()) == sorted(str(s) for s in saves[1:3])  # two kept, no partial one
+    latest = ck / str(saves[2])
+    victim = max((p for p in latest.rglob("*") if p.is_file() and "ocdbt" in str(p)), key=lambda p: p.stat().st_size)
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    r = run("zson_jax.evaluate", f"run_dir={d}")
+    assert_user_error(r, f"checkpoint {saves[2]} cannot be restored into this config (its array files are missing or "
+                         f"damaged")
+    r = call("zson_jax.train", *args, "resume=true")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"checkpoint {saves[2]} is damaged" in r.stderr and f"resuming from checkpoint {saves[1]} instead" in r.stderr
+    assert_matches_reference(d, "ssnet_reference")

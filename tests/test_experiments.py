@@ -34,8 +34,9 @@ def studies(script: str) -> list[str]:
 
 
 def test_each_recorded_study_gives_its_records_config():
-    # matmul_dtype=auto resolves by the machine (a resumed run keeps its own), the rest says how or where it runs
-    skip = RUN_INDEPENDENT | {"preset", "matmul_dtype"}
+    # matmul_dtype=auto and lstm_product=auto resolve by the machine (a resumed run keeps its own), the rest says how
+    # or where it runs
+    skip = RUN_INDEPENDENT | {"preset", "matmul_dtype", "lstm_product"}
     checked = 0
     for study in studies("recipe_900k.sh"):
         for split in ("14_8", "18_4"):

@@ -326,3 +326,99 @@ def test_attention_auto_takes_the_kernel_from_attention_kernel_from():
     saved = {k: v for k, v in dataclasses.asdict(TrainConfig(num_envs=16)).items() if k != "attention_kernel_from"}
     assert attention_impl(TrainConfig(**from_saved(saved))) == "xla"
     assert attention_impl(TrainConfig(**from_saved({**saved, "num_envs": 64}))) == "kernel"
+
+
+def test_packed_product_equals_the_bfloat16_product_and_keeps_its_backward():
+    """The packed product (csrc/product.cc) against XLA's bfloat16 product (bf16_matmul): its pack rounds as XLA's
+    convert does (the bfloat16 copy bit for bit), its forward sums the same bfloat16 operands to float32 rounding, at an
+    odd K and a row count that is no multiple of the kernel's 8-row blocks; its backward is bf16_matmul's, bit for bit."""
+    from conftest import randn
+
+    from zson_jax.models.layers import bf16_matmul, packed_matmul
+
+    assert kernels.product_unavailable_reason() is None
+    x, w, g = randn(0, (13, 199)), randn(1, (199, 64)), randn(2, (13, 64))
+    packed, plain = jax.jit(kernels.pack_bf16)(w)
+    chex.assert_shape(packed, (2, 100, 32, 2))
+    np.testing.assert_array_equal(np.asarray(plain).view(np.uint16), np.asarray(w.astype(jnp.bfloat16)).view(np.uint16))
+    got, want = jax.jit(packed_matmul)(x, w, (packed, plain)), jax.jit(bf16_matmul)(x, w)
+    exact = np.asarray(x.astype(jnp.bfloat16), np.float64) @ np.asarray(w.astype(jnp.bfloat16), np.float64)
+    np.testing.assert_allclose(got, exact, rtol=0, atol=2e-5 * np.abs(exact).max())
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-5 * np.abs(exact).max())
+    loss = lambda f: lambda x, w, *p: (f(x, w, *p) * g).sum()  # noqa: E731
+    gx, gw = jax.jit(jax.grad(loss(packed_matmul), (0, 1)))(x, w, (packed, plain))
+    rx, rw = jax.jit(jax.grad(loss(bf16_matmul), (0, 1)))(x, w)
+    chex.assert_trees_all_equal((gx, gw), (rx, rw))
+
+
+def test_packed_product_rows_and_vmapped_members_are_independent():
+    """Each row's sums, and each vmapped member's, do not depend on the others (the same bits alone and together)."""
+    from conftest import randn
+
+    xs, ws = randn(3, (3, 16, 983)), randn(4, (3, 983, 2048))
+    ps = jax.jit(jax.vmap(kernels.pack_bf16))(ws)[0]
+    ys = jax.jit(jax.vmap(kernels.packed_product))(xs, ps)
+    alone = jax.jit(kernels.packed_product)(xs[1], kernels.pack_bf16(ws[1])[0])
+    np.testing.assert_array_equal(ys[1], alone)
+    np.testing.assert_array_equal(jax.jit(kernels.packed_product)(xs[1, 5:7], ps[1]), alone[5:7])
+
+
+def test_lstm_product_auto_and_the_records_before_it():
+    """auto: the kernel for a bfloat16 product on a CPU with AVX512-BF16 and no AMX, else XLA; float32 and a run
+    recorded before the key (config.json without it) keep XLA's product."""
+    import dataclasses
+
+    from zson_jax.config import TrainConfig, from_saved
+    from zson_jax.run import lstm_product_impl
+    from zson_jax.timing import cpu_flags
+
+    flags = set(cpu_flags().split())
+    here = "kernel" if "avx512_bf16" in flags and "amx_bf16" not in flags else "xla"
+    assert lstm_product_impl(TrainConfig(matmul_dtype="bfloat16")) == here
+    assert lstm_product_impl(TrainConfig(matmul_dtype="bfloat16", model="zs_baseline")) == here
+    assert lstm_product_impl(TrainConfig(matmul_dtype="float32")) == "xla"
+    assert lstm_product_impl(TrainConfig(matmul_dtype="bfloat16", lstm_product="kernel")) == "kernel"
+    saved = {k: v for k, v in dataclasses.asdict(TrainConfig(matmul_dtype="bfloat16")).items() if k != "lstm_product"}
+    assert lstm_product_impl(TrainConfig(**from_saved(saved))) == "xla"
+
+
+def test_a_resume_keeps_its_lstm_product(tmp_path):
+    """lstm_product=auto (the command line's default) on a resume takes the run's own, XLA's for a run recorded
+    before the key, so that such a run resumes (check_out_dir compares the key) and keeps its bits."""
+    import dataclasses
+    import json
+
+    from zson_jax.config import TrainConfig, parse_overrides
+    from zson_jax.run import check_out_dir
+
+    out = tmp_path / "old"
+    out.mkdir()
+    old = {k: v for k, v in dataclasses.asdict(TrainConfig(matmul_dtype="bfloat16", out_dir=str(out))).items()
+           if k != "lstm_product"}
+    (out / "config.json").write_text(json.dumps(old))
+    cfg = parse_overrides(TrainConfig, ["matmul_dtype=bfloat16", f"out_dir={out}", "resume=true"])
+    assert cfg.lstm_product == "xla" and check_out_dir(cfg)["lstm_product"] == "xla"
+    (out / "config.json").write_text(json.dumps({**old, "lstm_product": "kernel"}))
+    assert parse_overrides(TrainConfig, ["matmul_dtype=bfloat16", f"out_dir={out}", "resume=true"]).lstm_product == \
+        "kernel"
+
+
+def test_training_with_the_packed_product_follows_xla_and_takes_it_in_the_update():
+    """Two updates of ZS-Baseline (the widest LSTM input, 3,648) from the same key on either product: the compiled
+    update calls the pack and the product kernel, and the parameters agree to the rounding of another summation
+    order."""
+    from zson_jax.config import TrainConfig, parse_overrides
+    from zson_jax.run import Experiment
+
+    out = {}
+    for lp in ("xla", "kernel"):
+        ex = Experiment(parse_overrides(TrainConfig, ["model=zs_baseline", "num_envs=4", "rollout_steps=5",
+                                                      "updates_per_call=2", "matmul_dtype=bfloat16",
+                                                      f"lstm_product={lp}"]))
+        r0 = jax.jit(ex.init)(jax.random.PRNGKey(0), ex.hp, ex.env_params)
+        hlo = jax.jit(ex.chunk).lower(r0, ex.hp, ex.env_params).as_text()
+        assert (kernels.PACKED_PRODUCT in hlo, kernels.PACK_BF16 in hlo) == ((lp == "kernel"),) * 2
+        out[lp] = jax.jit(ex.chunk)(r0, ex.hp, ex.env_params)
+    (p_x, m_x), (p_k, m_k) = (out[k] for k in ("xla", "kernel"))
+    chex.assert_trees_all_close(p_k.params, p_x.params, rtol=1e-3, atol=1e-5)
+    chex.assert_trees_all_close(m_k["loss"], m_x["loss"], rtol=1e-3)

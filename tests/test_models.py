@@ -291,3 +291,43 @@ def test_random_model_cannot_be_trained():
     static = Lr.StaticConfig(env=E.EnvConfig(num_rows=97), model="random")
     with pytest.raises(ValueError, match="no parameters to train"):
         Lr.make_train(static)
+
+
+@pytest.mark.parametrize("split_name", ["14_8", "Television"])
+def test_hierarchical_reward_pays_only_for_parents_the_split_keeps(bank, split_name):
+    """The zero-shot protocol for MJOLNIR-o's reward: a parent class that the split removes from the input (one of
+    its unseen classes) is never paid for, so the reward cannot reveal what the input hides. Each target's
+    parent table is the c2p file's parents in its order with the removed ones left out. Both splits remove a parent
+    (14_8's Television and Mirror, parents of Painting, Laptop, Pillow and others; 18_4 removes none), so the check
+    bites: a reward that kept every parent fails it."""
+    split = parse_split(split_name)
+    b = bank[0]
+    bits, prob = mjolnir.parent_tables(b, split)
+    kept, c2p = set(split.rows), mjolnir.c2p_prob()
+    from zson_jax.vocab import ROOM_OF_TARGET, TARGETS
+
+    dropped = 0
+    for t, name in enumerate(TARGETS):
+        listed = [(p, v) for p, v in c2p[mjolnir.C2P_ROOM[ROOM_OF_TARGET[name]]].get(name, {}).items()
+                  if p in VOCAB_INDEX]
+        want = [v for p, v in listed if VOCAB_INDEX[p] in kept]
+        dropped += len(listed) - len(want)
+        np.testing.assert_array_equal(prob[t, :len(want)], np.float32(want))
+        assert not prob[t, len(want):].any() and bits[:, t].max() < (1 << len(want))
+    assert dropped > 0
+
+
+def test_mjolnir_starts_from_the_normalised_adjacency_of_the_kept_classes(bank):
+    """The GCN's A starts as the release's D^-1/2 A0^T D^-1/2 of the split's kept rows, not the raw 0/1 graph (the
+    GCN test above checks the formula on the table it is handed; this checks the table a run is handed)."""
+    from zson_jax.config import TrainConfig, parse_overrides
+    from zson_jax.run import Experiment
+
+    ex = Experiment(parse_overrides(TrainConfig, ["model=mjolnir", "split=14_8", "num_envs=2", "matmul_dtype=float32"]))
+    rows = list(parse_split("14_8").rows)
+    raw = mjolnir.adjacency_101()[np.ix_(rows, rows)]
+    want = mjolnir.normalize_adj(raw)
+    assert not np.array_equal(want, raw) and ((want > 0) & (want < 1)).any()
+    np.testing.assert_array_equal(np.asarray(ex.env_params.extra["adj"]), want)
+    runner = jax.jit(ex.init)(jax.random.PRNGKey(0), ex.hp, ex.env_params)
+    np.testing.assert_array_equal(np.asarray(runner.params["params"]["graph"]["adj"]), want)

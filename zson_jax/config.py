@@ -70,7 +70,7 @@ class TrainConfig:
     bank: str = ""  # a scene file of `python -m zson_jax.scenes import`; empty: the packaged 120 iTHOR scenes
     out_dir: str = "runs/default"  # the run directory (config, metrics, checkpoints, evaluations)
     resume: bool = False  # continue the run in out_dir from its latest checkpoint
-    preset: str = ""  # "quick": the README's short run; "paper": the paper's 900,000 episodes
+    preset: str = ""  # quick: the README's short run; paper: the paper's 900,000 episodes; recipe: the default recipe's
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -80,9 +80,15 @@ PRESETS: dict[str, dict[str, Any]] = {
     # random actions' SR, a phase such runs leave by 100,000 (docs/training.md, "Choosing the recipe").
     "quick": {"num_envs": 16, "rollout_steps": 5, "total_episodes": 25_000, "lr": 1e-3,
               "eval_episodes_per_room": 100, "checkpoint_every": 500, "hide_target": 0.0, "vocab_targets": 0.0},
-    # The recipe at the paper's budget, with an evaluation every 100,000 episodes (the paper's Fig. 4).
+    # What the paper trains, at its budget with an evaluation every 100,000 episodes (its Fig. 4): the recipe's A2C
+    # schedule and the paper's episodes only, the same for every model (the baselines' recipe).
     "paper": {"num_envs": 16, "rollout_steps": 5, "total_episodes": 900_000, "lr": 1e-3, "lr_final_scale": 0.1,
-              "lr_decay_episodes": 300_000, "entropy_floor": 0.5, "eval_every": 100_000},
+              "lr_decay_episodes": 300_000, "entropy_floor": 0.5, "eval_every": 100_000, "hide_target": 0.0,
+              "vocab_targets": 0.0},
+    # The default recipe at the paper's budget: the same schedule with SSNet's hidden-target and vocabulary-target
+    # episodes, beyond the paper (what preset=paper was before it became the paper's own).
+    "recipe": {"num_envs": 16, "rollout_steps": 5, "total_episodes": 900_000, "lr": 1e-3, "lr_final_scale": 0.1,
+               "lr_decay_episodes": 300_000, "entropy_floor": 0.5, "eval_every": 100_000},
 }
 
 # Keys added after runs were recorded, with the value those runs used (their config.json lacks the key).
@@ -105,8 +111,9 @@ def from_saved(saved: dict) -> dict:
 # Keys whose change does not alter what a run computes up to its end (resuming with them changed is allowed):
 # total_episodes only says where to stop, so a finished run can be extended with resume=true.
 # observe only picks how the same observations are computed.
+# preset only names a set of keys; the keys themselves are compared.
 RUN_INDEPENDENT = {"out_dir", "resume", "eval_every", "eval_scenes", "checkpoint_every", "total_episodes", "observe",
-                   "coordinator", "process_id", "peer_timeout"}
+                   "coordinator", "process_id", "peer_timeout", "preset"}
 
 
 def help_text(cls) -> str:
@@ -168,10 +175,30 @@ def parse_overrides(cls, argv: list[str]):
             tname = t if isinstance(t, str) else t.__name__
             raise UserError(f"{k}={v!r}: expected a value of type {tname}")
     cfg = OmegaConf.to_object(base)
-    neutral_where_unused(cfg, set(pairs) | set(PRESETS.get(preset, {})))
+    kept = _resumed_preset(cfg, pairs, preset)
+    neutral_where_unused(cfg, set(pairs) | set(PRESETS.get(preset, {})) | kept)
     resolve_matmul_dtype(cfg)
+    resolve_lstm_product(cfg)
     validate(cfg)
     return cfg
+
+
+def _resumed_preset(cfg, pairs: dict, preset: str) -> set[str]:
+    """A resume keeps what its preset set when the run started: the keys of the preset that the command does not give
+    take the values of the run's config.json where that names the same preset (so a run started under an earlier
+    definition of a preset resumes as it ran). The keys so taken."""
+    if not (preset and getattr(cfg, "resume", False) and hasattr(cfg, "out_dir")):
+        return set()
+    try:
+        saved = from_saved(json.loads((Path(cfg.out_dir) / "config.json").read_text()))
+    except (OSError, ValueError, TypeError):  # none, or unreadable: check_out_dir's to report
+        return set()
+    if not isinstance(saved, dict) or saved.get("preset") != preset:
+        return set()
+    kept = {k for k in PRESETS[preset] if k not in pairs and k in saved}
+    for k in kept:
+        setattr(cfg, k, saved[k])
+    return kept
 
 
 # SSNet's recipe keys (they act on its detection rows) and the values with which they do nothing
@@ -217,6 +244,20 @@ def resolve_matmul_dtype(cfg):
         except (OSError, ValueError, TypeError):
             pass
     cfg.matmul_dtype = saved if saved in MATMUL_DTYPES else preferred_matmul_dtype()
+
+
+def resolve_lstm_product(cfg):
+    """lstm_product=auto on a resume takes the run's own (its config.json's; XLA's for a run recorded before the
+    key), so that a run keeps its product and resumes; a new run keeps auto, which run.lstm_product_impl
+    resolves by the machine."""
+    if getattr(cfg, "lstm_product", None) != "auto" or not getattr(cfg, "resume", False):
+        return
+    try:  # an unreadable config.json is check_out_dir's to report
+        saved = from_saved(json.loads((Path(cfg.out_dir) / "config.json").read_text()))["lstm_product"]
+    except (OSError, ValueError, TypeError, KeyError):
+        return
+    if saved in ("kernel", "xla"):
+        cfg.lstm_product = saved
 
 
 def validate(cfg):

@@ -2,6 +2,36 @@
 
 EARLY_INTERRUPT = "interrupted before the first update (nothing to checkpoint); rerun with resume=true"
 HARD_EXIT = False  # set by distributed.initialize: a process of a group exits without the runtime's shutdown
+# set where a failed checkpoint read or write left orbax's threads and coroutines behind: a command line then ends
+# without the interpreter's teardown, where they would print their tracebacks after its one error line
+ABANDONED_THREADS = False
+_REAL_STDERR = None  # fd 2 as it was, while mute_stderr points fd 2 at /dev/null
+
+
+def mute_stderr():
+    """fd 2 to /dev/null, the real one kept for an error line, until unmute_stderr (or the command's end): while a
+    checkpoint is written, a write that fails makes every other one in flight print a traceback from TensorStore's
+    threads, before and after the failure reaches the caller."""
+    import os
+    import sys
+
+    global _REAL_STDERR
+    if _REAL_STDERR is None:
+        sys.stderr.flush()
+        _REAL_STDERR = os.dup(2)
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, 2)
+        os.close(null)
+
+
+def unmute_stderr():
+    import os
+
+    global _REAL_STDERR
+    if _REAL_STDERR is not None:
+        os.dup2(_REAL_STDERR, 2)
+        os.close(_REAL_STDERR)
+        _REAL_STDERR = None
 
 
 class UserError(Exception):
@@ -33,9 +63,24 @@ def cli(main):
             doc = (sys.modules[main.__module__].__doc__ or "").strip().split("\n\n")[0]
             print(f"{doc}\n\n{h.text}")
             return 0
+        except OSError as e:
+            import errno
+
+            if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            where = f" writing {e.filename}" if e.filename else ""
+            print(f"error: no space left on the device{where}; free some space, then run the command again "
+                  f"(a training run or sweep: with resume=true, from its last checkpoint)", file=sys.stderr)
+            return 1
         except UserError as e:
+            if _REAL_STDERR is not None and argv is None:  # the command line's own stderr, muted since the fault
+                import os
+
+                os.write(_REAL_STDERR, f"error: {e}\n".encode())
+                os._exit(2)
+            unmute_stderr()
             print(f"error: {e}", file=sys.stderr)
-            if HARD_EXIT:
+            if HARD_EXIT or (ABANDONED_THREADS and argv is None):
                 import os
 
                 sys.stdout.flush()

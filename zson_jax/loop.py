@@ -161,9 +161,20 @@ class Member:
         return self.failed is None and self.host["episodes"] < self.cfg.total_episodes
 
     def truncate_metrics(self):
+        """The log cut back to the checkpoint's update: lines past it go, and so does a line that is not whole JSON
+        (the torn last line of a killed process or a full disk), as the checkpoint, not the log, says where the run is."""
         lines = self.metrics_path.read_text().splitlines() if self.metrics_path.exists() else []
-        kept = [ln for ln in lines if ln.strip() and json.loads(ln)["update"] <= self.host["updates"]]
+        kept = [ln for ln in lines if (rec := _record(ln)) is not None and rec["update"] <= self.host["updates"]]
         atomic_write(self.metrics_path, "".join(ln + "\n" for ln in kept))  # drop lines past the checkpoint
+
+
+def _record(line: str):
+    """A metrics.jsonl line as its dict; None for a blank or torn one."""
+    try:
+        rec = json.loads(line)
+    except ValueError:
+        return None
+    return rec if isinstance(rec, dict) and isinstance(rec.get("update"), int) else None
 
 
 def _take(tree, i):
@@ -421,7 +432,7 @@ def _resume(members: list[Member], runner, vmapped: bool, ex: Experiment):
         template = _member(runner, i) if vmapped else runner
         step, state = None, template
         if mb.cfg.resume and mb.ckpt.latest() is not None:
-            step, state, mb.host = mb.ckpt.restore(template, host0)
+            step, state, mb.host = mb.ckpt.restore(template, host0, fallback=True)
         states.append(state)
         steps.append(step)
     for i, mb in enumerate(members):

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
 import functools
 import hashlib
 import json
 import os
 import platform
+import shutil
+import sys
 from importlib import metadata
 from pathlib import Path
 
@@ -192,13 +196,59 @@ class Checkpoints:
         return self.mngr.latest_step()
 
     def save(self, step: int, runner, host: dict):
+        """Write checkpoint `step`; a failed write (a full disk, a lost directory) is one UserError line naming it
+        and what to do, its partial directory removed (orbax never restores one, and its bytes are the space a
+        rerun needs), the earlier checkpoints untouched."""
         from flax import serialization
 
-        tree = {"runner": serialization.to_state_dict(runner), "host": {k: np.asarray(v) for k, v in host.items()}}
-        self.mngr.save(step, args=self.ocp.args.StandardSave(tree))
-        self.mngr.wait_until_finished()
+        from zson_jax import errors
 
-    def restore(self, template_runner, host_template: dict, step: int | None = None):
+        tree = {"runner": serialization.to_state_dict(runner), "host": {k: np.asarray(v) for k, v in host.items()}}
+        errors.mute_stderr()  # a failed write's noise; the failure itself is this method's one line
+        try:
+            with orbax_quiet():
+                self.mngr.save(step, args=self.ocp.args.StandardSave(tree))
+                self.mngr.wait_until_finished()
+            errors.unmute_stderr()
+        except Exception as e:  # TensorStore's ValueError, an OSError, orbax's own: stderr stays muted to the end
+            self.close()
+            for partial in self.directory.glob(f"{step}.orbax-checkpoint-tmp*"):
+                shutil.rmtree(partial, ignore_errors=True)
+            last = self.latest()
+            again = "rerun with resume=true" + (f" (it continues from checkpoint {last})" if last is not None else "")
+            if _no_space(e):
+                raise UserError(f"writing checkpoint {step} in {self.directory} failed: no space left on its device; "
+                                f"free some space, then {again}") from None
+            raise UserError(f"writing checkpoint {step} in {self.directory} failed ({_first_line(e)}); "
+                            f"{again}") from None
+
+    def close(self):
+        """End orbax's background threads now, so that none is left to print into a closing process."""
+        with orbax_quiet():
+            try:
+                self.mngr.close()
+            except Exception:  # a manager whose write failed may fail to close too; its threads are done either way
+                pass
+
+    def restore(self, template_runner, host_template: dict, step: int | None = None, fallback: bool = False):
+        """(step, runner, host) of checkpoint `step` (the latest where None); UserError where it cannot be restored.
+        fallback (a resume): a latest checkpoint whose array files are damaged gives way to the newest intact earlier
+        one, said on one stderr line."""
+        try:
+            with orbax_quiet():
+                return self._restore(template_runner, host_template, step)
+        except DamagedCheckpoint as e:
+            earlier = [s for s in self.mngr.all_steps() if s < e.step]
+            if not (fallback and step is None and earlier):
+                self.close()
+                raise UserError(str(e)) from None
+            print(f"zson_jax: {e.why}; resuming from checkpoint {max(earlier)} instead", file=sys.stderr)
+            return self.restore(template_runner, host_template, max(earlier))
+        except UserError:
+            self.close()
+            raise
+
+    def _restore(self, template_runner, host_template: dict, step: int | None):
         from flax import serialization
 
         step = self.latest() if step is None else step
@@ -231,13 +281,62 @@ class Checkpoints:
             earlier = [s for s in self.mngr.all_steps() if s < step]
             hint = (f"; move {self.directory / str(step)} away to resume from checkpoint {max(earlier)}"
                     if earlier else "")
-            raise refuse(f"its array files are missing or damaged: {why}{hint}") from None
+            raise DamagedCheckpoint(step, f"checkpoint {step} cannot be restored into this config (its array files "
+                                          f"are missing or damaged: {why}{hint})",
+                                    f"checkpoint {step} is damaged ({why})") from None
         tree = _fields(tree, added, template=target) if added else tree
         runner = serialization.from_state_dict(template_runner, tree["runner"])
         host = {k: v.item() for k, v in tree["host"].items()}
         if ("runner", "episodes") in added:
             runner = runner.replace(episodes=jnp.asarray(int(host["episodes"]), jnp.int32))
         return step, runner, host
+
+
+class DamagedCheckpoint(UserError):
+    """A checkpoint whose array files cannot be read; `why`, the short form for the line of a fallback."""
+
+    def __init__(self, step: int, message: str, why: str):
+        super().__init__(message)
+        self.step, self.why = step, why
+
+
+@contextlib.contextmanager
+def orbax_quiet():
+    """orbax's writer and reader threads log a failure at ERROR with its traceback (and, at interpreter exit, their
+    unfinished coroutines print more); the caller reports it on one line instead. absl's log is muted meanwhile, and
+    a failure's leftover coroutines are collected here, before the process closes, with their noise dropped."""
+    import gc
+    import io
+    import logging
+    import time
+
+    log = logging.getLogger("absl")
+    level, hook = log.level, sys.unraisablehook
+    log.setLevel(logging.CRITICAL)
+    try:
+        yield
+    except BaseException:
+        from zson_jax import errors
+
+        errors.ABANDONED_THREADS = True
+        sys.unraisablehook = lambda _: None
+        with contextlib.redirect_stderr(io.StringIO()):  # TensorStore's reads in flight call back into the closed loop
+            time.sleep(0.2)
+            gc.collect()
+        raise
+    finally:
+        sys.unraisablehook = hook
+        log.setLevel(level)
+
+
+def _no_space(e: BaseException) -> bool:
+    text = str(e)
+    return getattr(e, "errno", None) in (errno.ENOSPC, errno.EDQUOT) or "No space left" in text or \
+        "RESOURCE_EXHAUSTED" in text
+
+
+def _first_line(e: BaseException) -> str:
+    return f"{type(e).__name__}: " + (str(e).splitlines() or [""])[0].split(" See full TensorStore details")[0][:160]
 
 
 # Fields added to the checkpointed state since runs were recorded (paths in its state dict), each restored from
@@ -340,10 +439,32 @@ def check_out_dir(cfg: TrainConfig):
         changes = ", ".join(f"{k}: {old.get(k)!r} -> {new[k]!r}" for k in diff)
         raise UserError(f"checkpoint in {out} is from a different config ({changes}); give its values to "
                         f"continue it, or choose another out_dir")
+    old_total = old.get("total_episodes", new["total_episodes"])
+    if new["total_episodes"] < old_total:
+        done = episodes_logged(out / "metrics.jsonl")
+        if done > new["total_episodes"]:
+            raise UserError(f"total_episodes={new['total_episodes']} is below the {done:,} episodes {out} has "
+                            f"trained (its total_episodes is {old_total}): config.json would say less than what "
+                            f"was trained; give total_episodes={old_total}, or at least {done}")
     # The run-independent keys as this resume sets them (a raised total_episodes says how long the run
     # now is), so that config.json keeps describing the run; resume itself stays as first recorded.
     new["resume"] = old.get("resume", False)
     return new
+
+
+def episodes_logged(metrics: Path) -> int:
+    """The most training episodes a run's metrics.jsonl records (0 where there is none; torn lines skipped)."""
+    try:
+        lines = metrics.read_text().splitlines()
+    except OSError:
+        return 0
+    best = 0
+    for ln in lines:
+        try:
+            best = max(best, int(json.loads(ln).get("episodes", 0)))
+        except (ValueError, TypeError, AttributeError):
+            continue
+    return best
 
 
 def check_writable(out: Path):

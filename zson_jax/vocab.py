@@ -125,6 +125,9 @@ def parse_split(spec: str) -> Split:
                     raise UserError(f"unknown split or class {n!r}: splits are {', '.join(SPLITS)}, classes are the"
                                     f" 22 targets" + closest(n, list(SPLITS) + list(TARGETS)))
                 raise UserError(f"unknown target class {n!r} in split {spec!r}" + closest(n, TARGETS))
+        repeated = sorted({n for n in names if names.count(n) > 1})
+        if repeated:
+            raise UserError(f"split {spec!r} names {', '.join(repeated)} twice: list each unseen class once")
         unseen = tuple(t for t in TARGETS if t in names)  # canonical order
     split = Split(name=spec, unseen=unseen)
     for room in ROOM_TYPES:
