@@ -250,9 +250,15 @@ def curve_tables(res: Path) -> list[str]:
     return lines
 
 
-# experiments/final_900k.sh's runs, as the paper's tables name them (Table 3's rows on 18_4).
-FINAL_RUNS = {"ssnet": "SSNet", "zs_baseline": "ZS-Baseline", "mjolnir": "MJOLNIR-o",
-              "ssnet_pr_off": "SSNet, SA on, PR off", "ssnet_sa_pr_off": "SSNet, SA off, PR off"}
+# experiments/final_900k.sh's runs: their rows' labels, and the paper's row each stands beside (Table 3's on 18_4).
+FINAL_RUNS = {"zs_baseline": "ZS-Baseline", "mjolnir": "MJOLNIR-o", "ssnet_paper": "SSNet, the paper's episodes",
+              "ssnet": "SSNet, the default recipe (beyond the paper)",
+              "ssnet_pr_off": "SSNet, SA on, PR off (default recipe)",
+              "ssnet_sa_pr_off": "SSNet, SA off, PR off (default recipe)"}
+FINAL_PAPER_ROW = {"zs_baseline": "ZS-Baseline", "mjolnir": "MJOLNIR-o", "ssnet_paper": "SSNet", "ssnet": "SSNet",
+                   "ssnet_pr_off": "SSNet, SA on, PR off", "ssnet_sa_pr_off": "SSNet, SA off, PR off"}
+# eval.json's cells in PAPER's order: unseen L>=1 SR, SPL, unseen L>=5 SR, SPL, then seen likewise
+FINAL_CELLS = [(g, lv, m) for g in ("unseen", "seen") for lv in ("L>=1", "L>=5") for m in ("SR", "SPL")]
 FINAL_SPLITS = ("14_8", "18_4", "normal")
 # The paper's Table 3 (18_4, unseen classes; SPEC section 8), in PAPER's order: unseen SR, SPL at L>=1, at L>=5.
 PAPER_ABLATIONS = {"SSNet, SA on, PR off": (27.9, 8.2, 12.1, 4.8, None, None, None, None),
@@ -261,9 +267,10 @@ PAPER_ABLATIONS = {"SSNet, SA on, PR off": (27.9, 8.2, 12.1, 4.8, None, None, No
 
 def final_tables(res: Path, img_dir: Path = ROOT / "docs" / "img") -> list[str]:
     """The paper's tables from experiments/final_900k.sh's records, experiments/results/final_<split>_<run>/
-    seed=N/ (one `python -m zson_jax.train` run each): per split and run, the mean over the finished seeds and
-    each seed's L>=1 SR / SPL at 900,000 episodes beside the paper's; then each seed's unseen SR at every
-    evaluation, its end over its best, and issue 12's acceptance for SSNet."""
+    seed=N/ (one `python -m zson_jax.train` run each): per split, every column of the paper (unseen and seen, L>=1
+    and L>=5, SR and SPL) as the mean and standard deviation over the finished seeds, the paper's row beside each,
+    then each seed's values; then each seed's unseen SR at every evaluation, its end over its best, and issue
+    12's acceptance for SSNet's default recipe."""
     recs = {}
     for split in FINAL_SPLITS:
         for run in FINAL_RUNS:
@@ -274,40 +281,47 @@ def final_tables(res: Path, img_dir: Path = ROOT / "docs" / "img") -> list[str]:
         return []
     lines = ["## The paper's tables at 900,000 episodes (experiments/final_900k.sh)", "",
              "Each row's runs: `experiments/final_900k.sh RUN CORE RUNS SPLIT SEED`, one seed a process, trained on "
-             "all 80 training scenes (holdout_val=false) at the default recipe, evaluated on the 40 test scenes "
-             "(eval.json: 2,000 episodes per class group). SR / SPL in percent at L>=1: the mean over the seeds "
-             "finished so far, then each seed's (0 / 1 / 2). Update minutes: of the training chunks, a chunk that a "
-             "pause of the run for a benchmark fell into (over 5x the run's median) counted at the median.", ""]
+             "all 80 training scenes (holdout_val=false), evaluated on the 40 test scenes (eval.json: 2,000 episodes "
+             "per class group). \"SSNet, the paper's episodes\" trains exactly as the baselines do (`ssnet_paper`); "
+             "the default recipe adds SSNet's hidden-target and vocabulary-target episodes, beyond the paper. SR / SPL "
+             "in percent: the mean ± the standard deviation over the seeds finished so far (n), each seed's below. "
+             "Update minutes: of the training chunks, a chunk that a pause of the run for a benchmark fell into (over "
+             "5x the run's median) counted at the median.", ""]
     seed_of = lambda d: d.name.split("=")[1]  # noqa: E731  (seed=N)
+    head = ("| model | n | unseen SR | unseen SPL | unseen L>=5 SR | unseen L>=5 SPL | seen SR | seen SPL | "
+            "seen L>=5 SR | seen L>=5 SPL |")
+    rule = "|---|---|" + "---|" * len(FINAL_CELLS)
+    cell = lambda e, c: e.get(c[0], {}).get(c[1], {}).get(c[2])  # noqa: E731
     for split in FINAL_SPLITS:
         rows = [(run, recs[split, run]) for run in FINAL_RUNS if (split, run) in recs]
         if not rows:
             continue
-        lines += [f"### Split {split}", "", "| model | seeds | unseen SR | unseen SPL | seen SR | seen SPL | "
-                  "update minutes per seed |", "|---|---|---|---|---|---|---|"]
-        curves = []
+        lines += [f"### Split {split}", "", head, rule]
+        paper_rows = {**PAPER.get(split, {}), **(PAPER_ABLATIONS if split == "18_4" else {})}
+        curves, per_seed, shown = [], [], set()
         for run, seeds in rows:
             evs = [json.loads((d / "eval.json").read_text()) for d in seeds]
             cells = []
-            for g in ("unseen", "seen"):
-                for m in ("SR", "SPL"):
-                    vals = [e[g]["L>=1"][m] for e in evs if e.get(g)]
-                    cells.append(f"{statistics.mean(vals):.1f} ({' / '.join(f'{v:.1f}' for v in vals)})"
-                                 if vals else "-")
-            # without the pauses: the runs' cores were lent to benchmarks and CI by `kill -STOP` now and then
-            mins = [update_minutes(d / "timing.jsonl")[1] for d in seeds if (d / "timing.jsonl").exists()]
-            names = ", ".join(seed_of(d) for d in seeds)
-            minutes = f"{statistics.mean(mins):.0f}" if mins else "-"
-            lines.append(f"| {FINAL_RUNS[run]} | {names} | " + " | ".join(cells) + f" | {minutes} |")
+            for c in FINAL_CELLS:
+                vals = [v for v in (cell(e, c) for e in evs) if v is not None]
+                sd = f" ± {statistics.stdev(vals):.1f}" if len(vals) > 1 else ""
+                cells.append(f"{statistics.mean(vals):.1f}{sd}" if vals else "-")
+            lines.append(f"| {FINAL_RUNS[run]} | {len(seeds)} | " + " | ".join(cells) + " |")
+            paper_label = FINAL_PAPER_ROW[run]
+            if paper_label in paper_rows and paper_label not in shown:
+                shown.add(paper_label)
+                lines.append(f"| {paper_label} (paper) | | " + " | ".join("-" if x is None else f"{x}"
+                                                                        for x in paper_rows[paper_label]) + " |")
+            for d, e in zip(seeds, evs):
+                t = d / "timing.jsonl"
+                minutes = f"{update_minutes(t)[1]:.0f}" if t.exists() else "-"
+                per_seed.append(f"| {FINAL_RUNS[run]} | {seed_of(d)} | " + " | ".join(
+                    "-" if cell(e, c) is None else f"{cell(e, c):.1f}" for c in FINAL_CELLS) + f" | {minutes} |")
             curves.append((run, seeds, evs))
-        paper_rows = {**PAPER.get(split, {}), **(PAPER_ABLATIONS if split == "18_4" else {})}
-        for label, v in paper_rows.items():
-            if label in FINAL_RUNS.values():
-                lines.append(f"| {label} (paper) | | " + " | ".join("-" if x is None else f"{x}" for x in
-                                                                   (v[0], v[1], v[4], v[5])) + " | |")
-        lines.append("")
+        lines += ["", f"Each seed on {split} (the last column: update minutes):", "",
+                  head.replace("| model | n |", "| model | seed |") + " minutes |", rule + "---|", *per_seed, ""]
         for run, seeds, evs in curves:
-            paper = paper_rows.get(FINAL_RUNS[run])
+            paper = paper_rows.get(FINAL_PAPER_ROW[run])
             if not evs[0].get("unseen"):  # the normal split: no unseen classes, so no curve of them
                 continue
             evals = [[r for r in map(json.loads, (d / "metrics.jsonl").read_text().splitlines()) if "eval" in r]
@@ -518,12 +532,12 @@ def main(argv):
     lines = ["# Results", "", "Generated by `python experiments/results_doc.py` from experiments/results/; "
              "SR / SPL in percent on the 40 test scenes, the evaluation episode list of eval_seed 0.", ""]
     runs = sorted(p for p in res.iterdir() if (p / "eval.json").exists())
+    lines += final_tables(res)  # the paper's tables first, before any study round
     lines += side_by_side(res)
     recipes, glance = recipe_tables(res)
     summary = res / "RECIPE_SUMMARY.md"  # the recipe study's conclusions so far, written by its author
     if summary.exists():
         lines += [summary.read_text().strip().replace(GLANCE, "\n".join(glance_table(glance)).strip()), ""]
-    lines += final_tables(res)
     lines += curve_tables(res)
     lines += recipes
     lines += sweep_tables(res)

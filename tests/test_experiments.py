@@ -89,6 +89,7 @@ def test_final_run_refuses_an_unknown_run():
 
 def test_final_tables_show_each_seed_beside_the_paper(tmp_path):
     import shutil
+    import statistics
     import sys
 
     sys.path.insert(0, str(ROOT / "experiments"))
@@ -100,10 +101,17 @@ def test_final_tables_show_each_seed_beside_the_paper(tmp_path):
     ev = [json.loads((rec / f"seed={s}" / "eval.json").read_text()) for s in (0, 2)]
     lines = results_doc.final_tables(tmp_path, img_dir=tmp_path)
     assert (tmp_path / "final_18_4_ssnet.png").stat().st_size > 0 and "![final_18_4_ssnet](img/final_18_4_ssnet.png)" in lines
-    row = next(ln for ln in lines if ln.startswith("| SSNet | 0, 2 |"))
+    label = "SSNet, the default recipe (beyond the paper)"
+    row = next(ln for ln in lines if ln.startswith(f"| {label} | 2 |"))
+    cells = row.strip("|").split(" | ")[2:]
+    assert len(cells) == 8  # every column of the paper: unseen and seen, L>=1 and L>=5, SR and SPL
+    for cell, (g, lv, m) in zip(cells, results_doc.FINAL_CELLS):
+        vals = [e[g][lv][m] for e in ev]
+        assert cell.strip() == f"{statistics.mean(vals):.1f} ± {statistics.stdev(vals):.1f}"
+    assert "| SSNet (paper) | | 28.6 | 9.0 | 12.5 | 5.6 | 59.0 | 19.7 | 38.6 | 18.3 |" in lines
+    for s, e in zip((0, 2), ev):  # each seed's values one table below
+        assert any(ln.startswith(f"| {label} | {s} | {e['unseen']['L>=1']['SR']:.1f} | ") for ln in lines)
     sr = [e["unseen"]["L>=1"]["SR"] for e in ev]
-    assert f"{(sr[0] + sr[1]) / 2:.1f} ({sr[0]:.1f} / {sr[1]:.1f})" in row
-    assert "| SSNet (paper) | | 28.6 | 9.0 | 59.0 | 19.7 | |" in lines
     verdict = next(ln for ln in lines if ln.startswith("Issue 12's acceptance on 18_4"))
     assert "0 of 2 finished seeds hold" in verdict and f"seed 0: unseen {sr[0]:.1f} < 28.6" in verdict
 

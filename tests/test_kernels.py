@@ -404,16 +404,17 @@ def test_a_resume_keeps_its_lstm_product(tmp_path):
 
 
 def test_training_with_the_packed_product_follows_xla_and_takes_it_in_the_update():
-    """Two updates of ZS-Baseline (the widest LSTM input, 3,648) from the same key on either product: the compiled
-    update calls the pack and the product kernel, and the parameters agree to the rounding of another summation
-    order."""
+    """Two updates of SSNet from the same key on either product (test_cli.TINY's sizes, self-attention off: the
+    cheapest program to compile that holds an LSTM): the compiled update calls the pack and the product kernel, and
+    the parameters agree to the rounding of another summation order (ZS-Baseline's 3,648-wide product, whose sums
+    XLA splits, is test_packed_product_equals_the_bfloat16_product_and_keeps_its_backward's case)."""
     from zson_jax.config import TrainConfig, parse_overrides
     from zson_jax.run import Experiment
 
     out = {}
     for lp in ("xla", "kernel"):
-        ex = Experiment(parse_overrides(TrainConfig, ["model=zs_baseline", "num_envs=4", "rollout_steps=5",
-                                                      "updates_per_call=2", "matmul_dtype=bfloat16",
+        ex = Experiment(parse_overrides(TrainConfig, ["split=18_4", "self_attention=false", "num_envs=4",
+                                                      "rollout_steps=5", "updates_per_call=2", "matmul_dtype=bfloat16",
                                                       f"lstm_product={lp}"]))
         r0 = jax.jit(ex.init)(jax.random.PRNGKey(0), ex.hp, ex.env_params)
         hlo = jax.jit(ex.chunk).lower(r0, ex.hp, ex.env_params).as_text()

@@ -180,6 +180,7 @@ def test_evaluate_target_and_own_word_vectors(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((run / "eval_target=Faucet.json").read_text())
     assert res["target"] == "Faucet" and set(res) >= {"Faucet", "found_in", "checkpoint"}
+    assert res["training_target"] == "" and "not zero-shot" not in r.stderr  # outside the vocabulary: never trained
     rooms = res["Faucet"]["by_room"]
     assert set(rooms) <= {"Kitchen", "Bathroom"} and res["Faucet"]["L>=1"]["episodes"] == 2 * len(rooms)
     assert all(int(s[9:]) % 100 > 20 for s in res["found_in"])
@@ -192,6 +193,23 @@ def test_evaluate_target_and_own_word_vectors(tmp_path):
     glove.write_text("".join(ln + "\n" for ln in glove.read_text().splitlines() if not ln.startswith("faucet ")))
     # (the run's word file changed: its vector for Faucet is gone)
     assert_user_error(call("zson_jax.evaluate", f"run_dir={run}", "target=Faucet"), "lacks class 'Faucet'")
+
+
+def test_evaluate_target_says_whether_the_class_was_a_possible_training_target():
+    """`evaluate target=X` is zero-shot only where X was never a target in training: not a seen class of the split,
+    and, in a run with vocabulary-target episodes, not a class those drew in its training scenes."""
+    from zson_jax.config import TrainConfig, parse_overrides
+    from zson_jax.evaluate import training_target
+    from zson_jax.run import Experiment
+    from zson_jax.vocab import VOCAB, parse_split
+
+    plain = Experiment(parse_overrides(TrainConfig, ["split=18_4", "vocab_targets=0", "hide_target=0"]))
+    assert training_target(plain, "Mug") == "one of the split's seen classes"
+    assert training_target(plain, "Toaster") == ""  # unseen in 18_4
+    recipe = Experiment(parse_overrides(TrainConfig, ["split=18_4"]))
+    ep, rows = recipe.env_params, list(parse_split("18_4").rows)
+    drawn = VOCAB[rows[int(np.asarray(ep.vocab_rows)[int(np.asarray(ep.room_scenes)[0, 0]), 0])]]
+    assert training_target(recipe, drawn).startswith("a vocabulary target") and training_target(plain, drawn) == ""
 
 
 def test_export_offline_reads_back_as_the_bank(bank, tmp_path):

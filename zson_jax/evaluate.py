@@ -101,9 +101,10 @@ def evaluate_target(ecfg: EvalConfig, cfg, ex, steps, step, runner, per_room: in
     s, n = EV.evaluate(runner.params, cfg.model, ex.static.model_options, ex.env_cfg, params, episodes, seed,
                        actions=ecfg.actions)
     res = EV.metrics(episodes, s, n, ex.split, groups=(name,))
+    trained = training_target(ex, name)
     res.update(model=cfg.model, target=name, keep_target_row=ecfg.keep_target_row, checkpoint=int(step),
                scenes=ecfg.scenes, found_in=[ex.info["scenes"][i] for i in np.flatnonzero(found)],
-               actions=ecfg.actions)
+               actions=ecfg.actions, training_target=trained)
     settings = {"scenes": ecfg.scenes, "target": name, "keep_target_row": ecfg.keep_target_row, "checkpoint": step,
                 "episodes_per_room": per_room, "seed": seed, "actions": ecfg.actions}
     tag = suffix(settings, {"scenes": "test", "target": None, "keep_target_row": False,
@@ -116,8 +117,30 @@ def evaluate_target(ecfg: EvalConfig, cfg, ex, steps, step, runner, per_room: in
     print(f"| model | {name} L>=1 SR / SPL | {name} L>=5 SR / SPL | episodes |\n|---|---|---|---|\n"
           f"| {ex.spec.label} (checkpoint {step}{', row kept' if ecfg.keep_target_row else ''}) | {cell(r1)} | "
           f"{cell(r5)} | {r1['episodes']} |")
+    if trained:
+        print(f"note: {name} was a possible training target of this run ({trained}): this is not zero-shot success",
+              file=sys.stderr)
     print(f"wrote {run_dir / f'eval{tag}.json'}", file=sys.stderr)
     return 0
+
+
+def training_target(ex, name: str) -> str:
+    """Why `name` could be a target in this run's training episodes ('' where it could not): one of the split's seen
+    classes, or, in a run with vocabulary-target episodes, a kept class those draw in some training scene."""
+    from zson_jax.vocab import TARGETS, VOCAB_INDEX
+
+    split = ex.split
+    if name in TARGETS and name not in split.unseen:
+        return "one of the split's seen classes"
+    if ex.cfg.vocab_targets > 0 and name in VOCAB_INDEX and VOCAB_INDEX[name] in split.rows:
+        row = list(split.rows).index(VOCAB_INDEX[name])
+        ep = ex.env_params
+        room_scenes, per_room = np.asarray(ep.room_scenes), np.asarray(ep.room_num_scenes)
+        scenes = [s for r in range(len(per_room)) for s in room_scenes[r, :per_room[r]]]
+        rows, count = np.asarray(ep.vocab_rows), np.asarray(ep.vocab_count)
+        if any(row in rows[s, :count[s]] for s in scenes):
+            return f"a vocabulary target of its vocab_targets={ex.cfg.vocab_targets} episodes"
+    return ""
 
 
 @cli
@@ -154,6 +177,25 @@ def main(argv) -> int:
                    paper=("Random", ex.spec.label)))
     print(f"wrote {run_dir / f'eval{tag}.json'}", file=sys.stderr)
     return 0
+
+
+def training_target(ex, name: str) -> str:
+    """Why `name` could be a target in this run's training episodes ('' where it could not): one of the split's seen
+    classes, or, in a run with vocabulary-target episodes, a kept class those draw in some training scene."""
+    from zson_jax.vocab import TARGETS, VOCAB_INDEX
+
+    split = ex.split
+    if name in TARGETS and name not in split.unseen:
+        return "one of the split's seen classes"
+    if ex.cfg.vocab_targets > 0 and name in VOCAB_INDEX and VOCAB_INDEX[name] in split.rows:
+        row = list(split.rows).index(VOCAB_INDEX[name])
+        ep = ex.env_params
+        room_scenes, per_room = np.asarray(ep.room_scenes), np.asarray(ep.room_num_scenes)
+        scenes = [s for r in range(len(per_room)) for s in room_scenes[r, :per_room[r]]]
+        rows, count = np.asarray(ep.vocab_rows), np.asarray(ep.vocab_count)
+        if any(row in rows[s, :count[s]] for s in scenes):
+            return f"a vocabulary target of its vocab_targets={ex.cfg.vocab_targets} episodes"
+    return ""
 
 
 if __name__ == "__main__":

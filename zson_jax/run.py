@@ -204,6 +204,10 @@ class Checkpoints:
         from zson_jax import errors
 
         tree = {"runner": serialization.to_state_dict(runner), "host": {k: np.asarray(v) for k, v in host.items()}}
+        if jax.process_count() > 1:  # a group's failures (a peer gone mid-save) are distributed.py's to name
+            self.mngr.save(step, args=self.ocp.args.StandardSave(tree))
+            self.mngr.wait_until_finished()
+            return
         errors.mute_stderr()  # a failed write's noise; the failure itself is this method's one line
         try:
             with orbax_quiet():
@@ -235,14 +239,18 @@ class Checkpoints:
         fallback (a resume): a latest checkpoint whose array files are damaged gives way to the newest intact earlier
         one, said on one stderr line."""
         try:
-            with orbax_quiet():
+            with orbax_quiet() if jax.process_count() == 1 else contextlib.nullcontext():
                 return self._restore(template_runner, host_template, step)
         except DamagedCheckpoint as e:
             earlier = [s for s in self.mngr.all_steps() if s < e.step]
+            message, why, damaged = str(e), e.why, e.step
+            e.__context__ = e.__traceback__ = None  # orbax's failed reads, held by the traceback until collected
+            del e
+            _collect_quietly()
             if not (fallback and step is None and earlier):
                 self.close()
-                raise UserError(str(e)) from None
-            print(f"zson_jax: {e.why}; resuming from checkpoint {max(earlier)} instead", file=sys.stderr)
+                raise UserError(message) from None
+            print(f"zson_jax: {why}; resuming from checkpoint {max(earlier)} instead", file=sys.stderr)
             return self.restore(template_runner, host_template, max(earlier))
         except UserError:
             self.close()
@@ -327,6 +335,19 @@ def orbax_quiet():
     finally:
         sys.unraisablehook = hook
         log.setLevel(level)
+
+
+def _collect_quietly():
+    """Collect what a failed orbax read left (coroutines whose reads failed, each printing "Exception ignored" when
+    it is finalised) now, with the interpreter's report of them muted."""
+    import gc
+
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda _: None
+    try:
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
 
 
 def _no_space(e: BaseException) -> bool:
