@@ -318,9 +318,10 @@ def orbax_quiet():
     import logging
     import time
 
-    log = logging.getLogger("absl")
-    level, hook = log.level, sys.unraisablehook
-    log.setLevel(logging.CRITICAL)
+    logs = [logging.getLogger(name) for name in ("absl", "asyncio")]  # asyncio: "Task exception was never retrieved"
+    levels, hook = [log.level for log in logs], sys.unraisablehook
+    for log in logs:
+        log.setLevel(logging.CRITICAL)
     try:
         yield
     except BaseException:
@@ -334,20 +335,25 @@ def orbax_quiet():
         raise
     finally:
         sys.unraisablehook = hook
-        log.setLevel(level)
+        for log, level in zip(logs, levels):
+            log.setLevel(level)
 
 
 def _collect_quietly():
     """Collect what a failed orbax read left (coroutines whose reads failed, each printing "Exception ignored" when
     it is finalised) now, with the interpreter's report of them muted."""
     import gc
+    import logging
 
-    hook = sys.unraisablehook
+    log = logging.getLogger("asyncio")  # a failed read's task, collected, logs "Task exception was never retrieved"
+    hook, level = sys.unraisablehook, log.level
     sys.unraisablehook = lambda _: None
+    log.setLevel(logging.CRITICAL)
     try:
         gc.collect()
     finally:
         sys.unraisablehook = hook
+        log.setLevel(level)
 
 
 def _no_space(e: BaseException) -> bool:
