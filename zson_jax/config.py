@@ -368,10 +368,7 @@ def validate(cfg):
         if cfg.observe == "kernel":
             use_kernel(EnvConfig(num_rows=1, observe="kernel"))  # builds it now: an error before any output
     if hasattr(cfg, "lstm_product"):
-        impls = ("auto", "kernel", "xla")
-        if cfg.lstm_product not in impls:
-            raise UserError(f"lstm_product={cfg.lstm_product!r}: must be one of {', '.join(impls)}"
-                            + closest(cfg.lstm_product, impls))
+        _check_choice(cfg, "lstm_product", ("auto", "kernel", "xla"))
         if cfg.lstm_product == "kernel":
             if getattr(cfg, "matmul_dtype", "bfloat16") != "bfloat16":
                 raise UserError(f"lstm_product=kernel is the bfloat16 product; matmul_dtype={cfg.matmul_dtype}")
@@ -381,10 +378,7 @@ def validate(cfg):
             if reason:
                 raise UserError(f"lstm_product=kernel: the product kernel is unavailable ({reason})")
     if hasattr(cfg, "attention"):
-        impls = ("auto", "kernel", "xla")
-        if cfg.attention not in impls:
-            raise UserError(f"attention={cfg.attention!r}: must be one of {', '.join(impls)}"
-                            + closest(cfg.attention, impls))
+        _check_choice(cfg, "attention", ("auto", "kernel", "xla"))
         if cfg.attention == "kernel":
             model, sa = getattr(cfg, "model", "ssnet"), getattr(cfg, "self_attention", True)
             if model != "ssnet" or not sa:
@@ -405,6 +399,12 @@ def validate(cfg):
         from zson_jax.vocab import parse_split
 
         parse_split(cfg.split)
+
+
+def _check_choice(cfg, key: str, choices: tuple[str, ...]):
+    value = getattr(cfg, key)
+    if value not in choices:
+        raise UserError(f"{key}={value!r}: must be one of {', '.join(choices)}" + closest(value, choices))
 
 
 def to_dict(cfg) -> dict:

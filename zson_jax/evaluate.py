@@ -179,24 +179,5 @@ def main(argv) -> int:
     return 0
 
 
-def training_target(ex, name: str) -> str:
-    """Why `name` could be a target in this run's training episodes ('' where it could not): one of the split's seen
-    classes, or, in a run with vocabulary-target episodes, a kept class those draw in some training scene."""
-    from zson_jax.vocab import TARGETS, VOCAB_INDEX
-
-    split = ex.split
-    if name in TARGETS and name not in split.unseen:
-        return "one of the split's seen classes"
-    if ex.cfg.vocab_targets > 0 and name in VOCAB_INDEX and VOCAB_INDEX[name] in split.rows:
-        row = list(split.rows).index(VOCAB_INDEX[name])
-        ep = ex.env_params
-        room_scenes, per_room = np.asarray(ep.room_scenes), np.asarray(ep.room_num_scenes)
-        scenes = [s for r in range(len(per_room)) for s in room_scenes[r, :per_room[r]]]
-        rows, count = np.asarray(ep.vocab_rows), np.asarray(ep.vocab_count)
-        if any(row in rows[s, :count[s]] for s in scenes):
-            return f"a vocabulary target of its vocab_targets={ex.cfg.vocab_targets} episodes"
-    return ""
-
-
 if __name__ == "__main__":
     sys.exit(main())

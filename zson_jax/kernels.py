@@ -146,24 +146,22 @@ def observe(pose, target, det_offset, det_row, det_feat, obs_template):
 @lru_cache(maxsize=None)
 def attend_unavailable_reason() -> str | None:
     """None once the attention kernels are built and registered (the first call builds them), else why not."""
-    try:
-        lib = ctypes.CDLL(str(_library("attend")))
-        jax.ffi.register_ffi_target(ATTEND_FORWARD, jax.ffi.pycapsule(lib.ZsonAttendForward), platform="cpu")
-        jax.ffi.register_ffi_target(ATTEND_BACKWARD, jax.ffi.pycapsule(lib.ZsonAttendBackward), platform="cpu")
-        jax.ffi.register_ffi_target(ATTEND_BACKWARD_WEIGHTS, jax.ffi.pycapsule(lib.ZsonAttendBackwardWeights),
-                                    platform="cpu")
-    except (OSError, RuntimeError, AttributeError) as e:
-        return str(e)
-    return None
+    return _register("attend", {ATTEND_FORWARD: "ZsonAttendForward", ATTEND_BACKWARD: "ZsonAttendBackward",
+                                ATTEND_BACKWARD_WEIGHTS: "ZsonAttendBackwardWeights"})
 
 
 @lru_cache(maxsize=None)
 def product_unavailable_reason() -> str | None:
     """None once the packed product's kernels are built and registered (the first call builds them), else why not."""
+    return _register("product", {PACK_BF16: "ZsonPackBf16", PACKED_PRODUCT: "ZsonPackedProduct"})
+
+
+def _register(library: str, targets: dict[str, str]) -> str | None:
+    """Each FFI target (name -> the library's handler symbol) of a kernel library registered: None, or why not."""
     try:
-        lib = ctypes.CDLL(str(_library("product")))
-        jax.ffi.register_ffi_target(PACK_BF16, jax.ffi.pycapsule(lib.ZsonPackBf16), platform="cpu")
-        jax.ffi.register_ffi_target(PACKED_PRODUCT, jax.ffi.pycapsule(lib.ZsonPackedProduct), platform="cpu")
+        lib = ctypes.CDLL(str(_library(library)))
+        for name, symbol in targets.items():
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
     except (OSError, RuntimeError, AttributeError) as e:
         return str(e)
     return None

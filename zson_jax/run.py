@@ -41,6 +41,16 @@ def static_config(cfg: TrainConfig, env_cfg: E.EnvConfig) -> Lr.StaticConfig:
                            lstm_product=lstm_product_impl(cfg), stop_loss=stop_loss_on(cfg))
 
 
+def check_one_cpu_device(cfg: TrainConfig, key: str):
+    """A CPU kernel asked for by `key`=kernel runs on one CPU device: GSPMD cannot split a custom call."""
+    import jax
+
+    if sharded(cfg):
+        raise UserError(f"{key}=kernel runs on one device: use {key}=xla with devices or several processes")
+    if jax.default_backend() != "cpu":
+        raise UserError(f"{key}=kernel runs on the CPU; this backend is {jax.default_backend()}")
+
+
 def lstm_product_impl(cfg: TrainConfig) -> str:
     """The LSTM's forward product. auto: the packed kernel for a bfloat16 product on one CPU device with AVX512-BF16
     dot products and no AMX tiles, where it builds; else XLA (AMX CPUs, whose tiles XLA uses; CPUs without bfloat16
@@ -52,11 +62,7 @@ def lstm_product_impl(cfg: TrainConfig) -> str:
     from zson_jax.timing import cpu_flags
 
     if cfg.lstm_product == "kernel":
-        if sharded(cfg):
-            raise UserError("lstm_product=kernel runs on one device: use lstm_product=xla with devices or several "
-                            "processes")
-        if jax.default_backend() != "cpu":
-            raise UserError(f"lstm_product=kernel runs on the CPU; this backend is {jax.default_backend()}")
+        check_one_cpu_device(cfg, "lstm_product")
     if cfg.lstm_product != "auto":
         return cfg.lstm_product
     dtype = preferred_matmul_dtype() if cfg.matmul_dtype == "auto" else cfg.matmul_dtype
@@ -80,10 +86,7 @@ def attention_impl(cfg: TrainConfig) -> str:
     import jax
 
     if cfg.attention == "kernel":
-        if sharded(cfg):
-            raise UserError("attention=kernel runs on one device: use attention=xla with devices or several processes")
-        if jax.default_backend() != "cpu":
-            raise UserError(f"attention=kernel runs on the CPU; this backend is {jax.default_backend()}")
+        check_one_cpu_device(cfg, "attention")
     if cfg.attention != "auto":
         return cfg.attention
     if cfg.model != "ssnet" or not cfg.self_attention or sharded(cfg) or jax.default_backend() != "cpu" or \
@@ -243,7 +246,7 @@ class Checkpoints:
                 return self._restore(template_runner, host_template, step)
         except DamagedCheckpoint as e:
             earlier = [s for s in self.mngr.all_steps() if s < e.step]
-            message, why, damaged = str(e), e.why, e.step
+            message, why = str(e), e.why
             e.__context__ = e.__traceback__ = None  # orbax's failed reads, held by the traceback until collected
             del e
             _collect_quietly()
@@ -313,7 +316,6 @@ def orbax_quiet():
     """orbax's writer and reader threads log a failure at ERROR with its traceback (and, at interpreter exit, their
     unfinished coroutines print more); the caller reports it on one line instead. absl's log is muted meanwhile, and
     a failure's leftover coroutines are collected here, before the process closes, with their noise dropped."""
-    import gc
     import io
     import logging
     import time
@@ -328,10 +330,9 @@ def orbax_quiet():
         from zson_jax import errors
 
         errors.ABANDONED_THREADS = True
-        sys.unraisablehook = lambda _: None
         with contextlib.redirect_stderr(io.StringIO()):  # TensorStore's reads in flight call back into the closed loop
             time.sleep(0.2)
-            gc.collect()
+            _collect_quietly()
         raise
     finally:
         sys.unraisablehook = hook
